@@ -1,0 +1,328 @@
+"""Typed configuration: one frozen dataclass per component, loaded from TOML with overrides."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "default.toml"
+
+
+class ConfigError(ValueError):
+    """A config file or override names an unknown key or holds a bad value."""
+
+
+def _f(default: Any, help: str, **kw: Any) -> Any:
+    """A dataclass field with a help string (shown by `describe`)."""
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda d=default: type(d)(d), metadata={"help": help}, **kw)
+    return field(default=default, metadata={"help": help}, **kw)
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    source: str = _f("synthetic", "scene source: synthetic | womd | highway")
+    train_glob: str = _f("data/synthetic/train/*", "glob of training scene shards")
+    eval_glob: str = _f("data/synthetic/eval/*", "glob of evaluation scene shards")
+    train_dir: str = _f("data/synthetic/train", "where make_scenes writes the train split")
+    eval_dir: str = _f("data/synthetic/eval", "where make_scenes writes the eval split")
+    num_train_scenes: int = _f(2000, "scenes make_scenes writes to the train split")
+    num_eval_scenes: int = _f(500, "scenes make_scenes writes to the eval split")
+    scenes_per_shard: int = _f(250, "scenes per TFRecord shard")
+    seed: int = _f(0, "generator seed (the eval split uses seed + 1_000_003)")
+    highway_env: str = _f("highway-v0", "highway-env id when source = highway")
+    skip_bad_records: bool = _f(False, "skip and count corrupt TFRecord records instead of failing")
+
+    def __post_init__(self) -> None:
+        if self.source not in ("synthetic", "womd", "highway"):
+            raise ConfigError(f"data.source must be synthetic, womd or highway, not {self.source!r}")
+
+
+@dataclass(frozen=True)
+class RasterConfig:
+    raster_px: int = _f(128, "raster side length [px]")
+    meters_per_px: float = _f(0.5, "raster resolution [m/px]")
+    history_steps: int = _f(10, "past steps drawn as trails (1 s at 10 Hz)")
+    ego_forward_fraction: float = _f(0.5, "ego position from the top as a fraction of the height (0.5 = centre)")
+    blackout: bool = _f(False, "replace every raster by zeros (the paper's blackout-image ablation)")
+
+
+@dataclass(frozen=True)
+class PromptConfig:
+    style: str = _f("compact", "paper: the paper's full prompt; compact: thinned content for CPU")
+    use_route: bool = _f(True, "include the route; false replaces it by a high-level command")
+    num_route_points: int = _f(10, "route points in the prompt")
+    route_interval: int = _f(8, "route point stride along the projected route [points]")
+    num_past_points: int = _f(5, "past positions/velocities/accelerations in the prompt")
+    past_stride: int = _f(2, "stride between past points [steps at 10 Hz]")
+    num_agents: int = _f(4, "nearest valid agents whose current location is listed")
+
+
+@dataclass(frozen=True)
+class TrajectoryConfig:
+    num_waypoints: int = _f(16, "waypoints the model writes")
+    output_hz: float = _f(2.0, "rate of the written waypoints [Hz]")
+    sim_hz: float = _f(10.0, "rate used for metrics and dynamics [Hz]")
+
+    @property
+    def horizon_s(self) -> float:
+        return self.num_waypoints / self.output_hz
+
+
+@dataclass(frozen=True)
+class TokenizerConfig:
+    kind: str = _f("builtin", "builtin (number-aware vocabulary) | hf (a Hugging Face fast tokenizer)")
+    hf_path: str = _f("", "directory of a saved Hugging Face tokenizer when kind = hf")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    backend: str = _f("builtin", "builtin (small PaLI-style model) | hf (Hugging Face vision-language model)")
+    d_model: int = _f(128, "transformer width")
+    n_heads: int = _f(4, "attention heads")
+    enc_layers: int = _f(3, "encoder layers over [image tokens; prompt tokens]")
+    dec_layers: int = _f(3, "decoder layers")
+    vit_layers: int = _f(2, "ViT layers over image patches")
+    patch_px: int = _f(16, "ViT patch side [px]")
+    mlp_ratio: int = _f(4, "MLP hidden width as a multiple of d_model")
+    dropout: float = _f(0.0, "dropout probability")
+    max_prompt_tokens: int = _f(320, "prompt tokens kept (truncated beyond)")
+    max_output_tokens: int = _f(120, "maximum generated tokens, EOS included")
+    hf_model_path: str = _f("", "local directory of a Hugging Face model when backend = hf")
+
+
+@dataclass(frozen=True)
+class SFTConfig:
+    steps: int = _f(1500, "training steps")
+    batch_size: int = _f(32, "scenes per step")
+    lr_peak: float = _f(3e-3, "peak learning rate after warm-up")
+    warmup_steps: int = _f(150, "linear warm-up steps")
+    decay_scale_steps: int = _f(150, "inverse-sqrt decay: lr = peak * sqrt(scale / step) after warm-up")
+    weight_decay: float = _f(0.01, "AdamW weight decay")
+    grad_clip: float = _f(1.0, "gradient-norm clip")
+    eval_every: int = _f(500, "steps between open-loop evaluations")
+    eval_scenes: int = _f(64, "held-out scenes per periodic evaluation")
+    ckpt_every: int = _f(500, "steps between checkpoints")
+    num_workers: int = _f(1, "data-loading worker processes")
+    time_index_jitter: int = _f(0, "random shift of the current time index for augmentation [steps]")
+    seed: int = _f(0, "training seed")
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    w_o: float = _f(0.5, "off-road weight: r_t = -(1-w_o) c_t - w_o I_t")
+    level: str = _f("token", "token: each waypoint's reward on its token; sequence: sum on the last token")
+    parse_failure_penalty: float = _f(1.0, "penalty placed on the token where parsing failed")
+    comfort: float = _f(0.0, "weight of the jerk comfort term (off by default)")
+    progress: float = _f(0.0, "weight of the route-progress term (off by default)")
+    infeasibility: float = _f(0.0, "weight of the kinematic-infeasibility term (off by default)")
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.w_o <= 1.0:
+            raise ConfigError(f"reward.w_o must be in [0, 1], not {self.w_o}")
+        if self.level not in ("token", "sequence"):
+            raise ConfigError(f"reward.level must be token or sequence, not {self.level!r}")
+
+
+@dataclass(frozen=True)
+class RLConfig:
+    steps: int = _f(150, "learner steps")
+    batch_size: int = _f(32, "rollouts per learner step")
+    lr_peak: float = _f(3e-4, "peak learning rate")
+    warmup_frac: float = _f(0.2, "share of steps with linear warm-up, then constant")
+    gamma: float = _f(1.0, "discount of the reward-to-go")
+    alpha: float = _f(0.1, "KL weight: (1-alpha) pg + alpha KL")
+    value_coef: float = _f(0.5, "value-loss coefficient c_v")
+    kl_estimator: str = _f("exact", "exact (full vocabulary) | k1 | k3")
+    temperature: float = _f(1.0, "sampling temperature of the actors")
+    importance_clip: float = _f(0.0, "truncate importance weights pi/mu at this value; 0 disables them")
+    grad_clip: float = _f(1.0, "gradient-norm clip")
+    max_policy_lag: int = _f(4, "drop rollouts more than this many versions old")
+    sync_every: int = _f(1, "publish weights every N steps")
+    ckpt_every: int = _f(50, "steps between checkpoints")
+    queue_size: int = _f(256, "bounded intake queue [rollouts]")
+    seed: int = _f(0, "learner seed")
+
+    def __post_init__(self) -> None:
+        if self.kl_estimator not in ("exact", "k1", "k3"):
+            raise ConfigError(f"rl.kl_estimator must be exact, k1 or k3, not {self.kl_estimator!r}")
+
+
+@dataclass(frozen=True)
+class TransportConfig:
+    run: str = _f("", "run name R in magnified/R/...; empty: the basename of the learner's --out")
+    mode: str = _f("peer", "zenoh session mode: peer | client | router")
+    listen: list = _f(["tcp/127.0.0.1:7447"], "endpoints the learner listens on")
+    connect: list = _f(["tcp/127.0.0.1:7447"], "endpoints actors connect to")
+    multicast_scouting: bool = _f(False, "enable zenoh multicast scouting")
+    max_message_mb: int = _f(1024, "largest message accepted [MiB]")
+    tls_root_ca: str = _f("", "TLS root CA certificate (PEM); enables tls/ endpoints")
+    tls_cert: str = _f("", "TLS certificate of this process (PEM)")
+    tls_key: str = _f("", "TLS private key of this process (PEM)")
+    user: str = _f("", "zenoh user for user/password authentication")
+    password: str = _f("", "zenoh password for user/password authentication")
+    credentials_file: str = _f("", "file of user:password lines a listening session accepts")
+
+
+@dataclass(frozen=True)
+class ActorConfig:
+    num_actors: int = _f(2, "actor processes started by python -m actors")
+    scenes_per_batch: int = _f(8, "scenes sampled per actor iteration")
+    samples_per_scene: int = _f(2, "plans sampled per scene")
+    seed: int = _f(0, "base seed; actor i uses seed + i")
+    connect_timeout_s: float = _f(120.0, "give up waiting for the learner after this long [s]")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    replan_every: int = _f(5, "closed-loop re-planning period K [steps at 10 Hz]")
+    agents: str = _f("log", "other agents: log | idm")
+    dynamics: str = _f("waypoint", "ego dynamics: waypoint | bicycle")
+    num_scenes: int = _f(500, "eval scenes (0 = all)")
+    batch_size: int = _f(64, "scenes planned per policy call")
+    workers: int = _f(1, "simulation worker processes")
+    seed: int = _f(0, "evaluation seed")
+    greedy: bool = _f(True, "decode greedily (false: sample at rl.temperature)")
+
+
+@dataclass(frozen=True)
+class Config:
+    data: DataConfig = field(default_factory=DataConfig)
+    raster: RasterConfig = field(default_factory=RasterConfig)
+    prompt: PromptConfig = field(default_factory=PromptConfig)
+    trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
+    tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    sft: SFTConfig = field(default_factory=SFTConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    rl: RLConfig = field(default_factory=RLConfig)
+    transport: TransportConfig = field(default_factory=TransportConfig)
+    actor: ActorConfig = field(default_factory=ActorConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+def _build(cls: type, values: dict, where: str) -> Any:
+    """Build dataclass `cls` from a nested dict, rejecting unknown keys by full name."""
+    hints = typing.get_type_hints(cls)
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in values.items():
+        name = f"{where}{key}"
+        if key not in known:
+            raise ConfigError(f"unknown config key {name!r} (known: {', '.join(sorted(known))})")
+        typ = hints[key]
+        if dataclasses.is_dataclass(typ):
+            if not isinstance(value, dict):
+                raise ConfigError(f"config key {name!r} is a section, not a value")
+            kwargs[key] = _build(typ, value, f"{name}.")
+        else:
+            kwargs[key] = _coerce(typ, value, name)
+    return cls(**kwargs)
+
+
+def _coerce(typ: Any, value: Any, name: str) -> Any:
+    if typ is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    expected = {int: int, float: float, str: str, bool: bool, list: list, dict: dict}.get(typ)
+    if expected is not None:
+        ok = isinstance(value, expected) and not (expected is int and isinstance(value, bool))
+        if not ok:
+            raise ConfigError(f"config key {name!r} must be {expected.__name__}, got {value!r}")
+    return value
+
+
+def _parse_value(text: str) -> Any:
+    """Parse an override value as a TOML value; bare words are strings."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(tree: dict, overrides: list[str]) -> dict:
+    """Apply `a.b=v` overrides to a nested dict (copying the touched sections)."""
+    tree = {k: (dict(v) if isinstance(v, dict) else v) for k, v in tree.items()}
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} must look like section.key=value")
+        path, text = item.split("=", 1)
+        parts = path.strip().split(".")
+        node = tree
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override {path!r}: {part!r} is a value, not a section")
+        node[parts[-1]] = _parse_value(text.strip())
+    return tree
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
+    """Load a TOML config (default: configs/default.toml) and apply `--set` overrides."""
+    path = Path(path) if path else DEFAULT_CONFIG
+    try:
+        with open(path, "rb") as f:
+            tree = tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {path}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: {e}") from None
+    tree = apply_overrides(tree, overrides or [])
+    return _build(Config, tree, "")
+
+
+def to_dict(cfg: Any) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def to_toml(cfg: Any) -> str:
+    """Serialise a Config to TOML (sections of scalars and lists)."""
+    lines: list[str] = []
+    for section, values in to_dict(cfg).items():
+        lines.append(f"[{section}]")
+        for key, value in values.items():
+            lines.append(f"{key} = {_toml_value(value)}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} to TOML")
+
+
+def describe(cls: type = Config, prefix: str = "") -> list[tuple[str, Any, str]]:
+    """(key, default, help) for every field, for --help-config."""
+    rows = []
+    for f in dataclasses.fields(cls):
+        typ = typing.get_type_hints(cls)[f.name]
+        if dataclasses.is_dataclass(typ):
+            rows += describe(typ, f"{prefix}{f.name}.")
+        else:
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+            rows.append((f"{prefix}{f.name}", default, f.metadata.get("help", "")))
+    return rows
+
+
+def add_config_args(parser: argparse.ArgumentParser) -> None:
+    """The --config / --set flags every command takes."""
+    parser.add_argument("--config", default=None, help=f"TOML config file (default: {DEFAULT_CONFIG.relative_to(DEFAULT_CONFIG.parent.parent)})")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config value, e.g. --set rl.alpha=0.3 (repeatable)")
+
+
+def config_from_args(args: argparse.Namespace) -> Config:
+    return load_config(args.config, args.overrides)

@@ -1,0 +1,5 @@
+"""Shared pytest fixtures."""
+import os
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
