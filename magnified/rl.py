@@ -1,0 +1,133 @@
+"""The RLFT loss: REINFORCE with a learned value baseline and a KL penalty to the SFT model."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+
+@dataclass(frozen=True)
+class RLLoss:
+    """Named terms of one RLFT loss evaluation; `total` is what gets backpropagated.
+
+    total = (1 - alpha) * pg + alpha * kl + value_coef * value, each a per-sequence sum over
+    valid tokens averaged over the batch. The rest are detached diagnostics.
+    """
+
+    total: torch.Tensor
+    pg: torch.Tensor
+    kl: torch.Tensor
+    value: torch.Tensor
+    entropy: torch.Tensor
+    kl_per_token: torch.Tensor
+    mean_return: torch.Tensor
+    mean_advantage_raw: torch.Tensor
+    importance_weight_mean: torch.Tensor
+
+    def scalars(self) -> dict[str, float]:
+        return {k: float(v.detach()) for k, v in self.__dict__.items()}
+
+
+def rewards_to_go(rewards: torch.Tensor, mask: torch.Tensor, gamma: float) -> torch.Tensor:
+    """Q~_t = sum_{t' >= t} gamma^(t'-t) r_t' over valid tokens.
+
+    rewards (B, L) float, mask (B, L) bool -> (B, L); zero where mask is False.
+    """
+    r = rewards * mask  # (B, L)
+    out = torch.zeros_like(r)
+    running = torch.zeros_like(r[:, 0])  # (B,)
+    for t in range(r.shape[1] - 1, -1, -1):
+        running = r[:, t] + gamma * running
+        out[:, t] = running
+    return out * mask
+
+
+def normalise(x: torch.Tensor, mask: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
+    """(x - mean) / std over the valid entries of the whole batch; zero elsewhere."""
+    n = mask.sum().clamp(min=1)
+    mean = (x * mask).sum() / n
+    var = (((x - mean) * mask) ** 2).sum() / n
+    return (x - mean) / torch.sqrt(var + eps) * mask
+
+
+def kl_to_reference(logits: torch.Tensor, ref_logits: torch.Tensor, actions: torch.Tensor,
+                    estimator: str = "exact") -> torch.Tensor:
+    """Per-token KL(pi || pi_ref) (B, L).
+
+    exact: sum over the vocabulary of p log(p / q); k1: log p(a) - log q(a); k3: (q/p)(a) - 1 - log(q/p)(a),
+    where a are the sampled tokens (k1/k3 are unbiased estimators for large vocabularies).
+    """
+    logp = F.log_softmax(logits.float(), dim=-1)  # (B, L, V)
+    logq = F.log_softmax(ref_logits.float(), dim=-1)  # (B, L, V)
+    if estimator == "exact":
+        return (logp.exp() * (logp - logq)).sum(-1)  # (B, L)
+    lp_a = logp.gather(-1, actions[..., None]).squeeze(-1)  # (B, L)
+    lq_a = logq.gather(-1, actions[..., None]).squeeze(-1)  # (B, L)
+    if estimator == "k1":
+        return lp_a - lq_a
+    if estimator == "k3":
+        log_ratio = lq_a - lp_a
+        return torch.exp(log_ratio) - 1.0 - log_ratio
+    raise ValueError(f"unknown KL estimator {estimator!r}: use exact, k1 or k3")
+
+
+def sequence_level(rewards: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The sequence-level ablation: every row's summed reward on its last valid token (B, L)."""
+    total = (rewards * mask).sum(-1)  # (B,)
+    last = (mask.long().cumsum(-1) == mask.sum(-1, keepdim=True)) & mask  # (B, L) one-hot on last valid
+    return last * total[:, None]
+
+
+def rl_loss(
+    logits: torch.Tensor,
+    ref_logits: torch.Tensor,
+    values: torch.Tensor,
+    actions: torch.Tensor,
+    rewards: torch.Tensor,
+    mask: torch.Tensor,
+    *,
+    alpha: float,
+    gamma: float = 1.0,
+    value_coef: float = 0.5,
+    kl_estimator: str = "exact",
+    behaviour_logprobs: torch.Tensor | None = None,
+    importance_clip: float = 0.0,
+) -> RLLoss:
+    """The loss of DESIGN.md.
+
+    logits, ref_logits (B, L, V): policy and frozen reference at each output position
+    values (B, L): V(s_t) from the value head; actions (B, L) int64: the sampled tokens
+    rewards (B, L): per-token rewards (already placed, token- or sequence-level)
+    mask (B, L) bool: True up to and including EOS (padding after EOS is masked out)
+    behaviour_logprobs (B, L): the actor's sampling log-probs, for truncated importance weights
+    """
+    maskf = mask.float()
+    batch = logits.shape[0]
+    logp_all = F.log_softmax(logits.float(), dim=-1)  # (B, L, V)
+    logp = logp_all.gather(-1, actions[..., None]).squeeze(-1)  # (B, L)
+
+    returns = rewards_to_go(rewards.float(), mask, gamma)  # (B, L)
+    adv_raw = (returns - values.detach().float()) * maskf  # (B, L)
+    adv = normalise(adv_raw, mask)  # (B, L)
+
+    weight = torch.ones_like(logp)
+    if importance_clip > 0 and behaviour_logprobs is not None:
+        weight = torch.exp(logp.detach() - behaviour_logprobs.float()).clamp(max=importance_clip)
+
+    pg = -(weight * logp * adv * maskf).sum() / batch
+    kl_tok = kl_to_reference(logits, ref_logits, actions, kl_estimator) * maskf  # (B, L)
+    kl = kl_tok.sum() / batch
+    value = (((values.float() - returns) ** 2) * maskf).sum() / batch
+    total = (1.0 - alpha) * pg + alpha * kl + value_coef * value
+
+    n = maskf.sum().clamp(min=1)
+    entropy = -(logp_all.exp() * logp_all).sum(-1)  # (B, L)
+    return RLLoss(
+        total=total, pg=pg.detach(), kl=kl.detach(), value=value.detach(),
+        entropy=((entropy * maskf).sum() / n).detach(),
+        kl_per_token=(kl_tok.sum() / n).detach(),
+        mean_return=((returns[:, 0]).mean()).detach(),
+        mean_advantage_raw=((adv_raw.sum() / n)).detach(),
+        importance_weight_mean=((weight * maskf).sum() / n).detach(),
+    )

@@ -1,0 +1,90 @@
+"""The RLFT loss against hand-computed values."""
+import math
+
+import pytest
+import torch
+
+from magnified.rl import kl_to_reference, normalise, rewards_to_go, rl_loss, sequence_level
+
+
+def test_rewards_to_go_by_hand():
+    r = torch.tensor([[1.0, 0.0, -2.0, 5.0]])
+    m = torch.tensor([[True, True, True, False]])
+    q = rewards_to_go(r, m, gamma=0.5)
+    # t=2: -2; t=1: 0 + 0.5*-2 = -1; t=0: 1 + 0.5*-1 = 0.5; masked token (after EOS) ignored
+    assert torch.allclose(q, torch.tensor([[0.5, -1.0, -2.0, 0.0]]))
+    assert torch.allclose(rewards_to_go(r, m, 1.0), torch.tensor([[-1.0, -2.0, -2.0, 0.0]]))
+
+
+def test_normalise_uses_only_valid_tokens():
+    x = torch.tensor([[1.0, 3.0, 100.0]])
+    m = torch.tensor([[True, True, False]])
+    out = normalise(x, m)
+    assert torch.allclose(out, torch.tensor([[-1.0, 1.0, 0.0]]), atol=1e-4)
+
+
+def test_exact_kl_by_hand_and_estimators():
+    p = torch.tensor([0.5, 0.25, 0.25])
+    q = torch.tensor([0.25, 0.5, 0.25])
+    logits = p.log().view(1, 1, 3)
+    ref = q.log().view(1, 1, 3)
+    exact = 0.5 * math.log(2) + 0.25 * math.log(0.5)
+    a = torch.tensor([[0]])
+    assert kl_to_reference(logits, ref, a, "exact").item() == pytest.approx(exact, abs=1e-6)
+    assert kl_to_reference(logits, ref, a, "k1").item() == pytest.approx(math.log(2), abs=1e-6)
+    r = 0.5  # q(a) / p(a)
+    assert kl_to_reference(logits, ref, a, "k3").item() == pytest.approx(r - 1 - math.log(r), abs=1e-6)
+    with pytest.raises(ValueError):
+        kl_to_reference(logits, ref, a, "k9")
+
+
+def test_sequence_level_moves_sum_to_last_valid_token():
+    r = torch.tensor([[1.0, -2.0, 0.5, 9.0], [3.0, 0.0, 0.0, 0.0]])
+    m = torch.tensor([[True, True, True, False], [True, False, False, False]])
+    out = sequence_level(r, m)
+    assert torch.allclose(out, torch.tensor([[0.0, 0.0, -0.5, 0.0], [3.0, 0.0, 0.0, 0.0]]))
+
+
+def test_loss_terms_by_hand():
+    # Two sequences of two tokens over a 2-token vocabulary; the second row's last token is padding.
+    logits = torch.zeros(2, 2, 2, requires_grad=True)  # uniform policy: log p = log 0.5
+    ref = torch.zeros(2, 2, 2)  # identical reference: KL = 0
+    values = torch.tensor([[0.0, 0.0], [1.0, 0.0]], requires_grad=True)
+    actions = torch.tensor([[0, 1], [1, 0]])
+    rewards = torch.tensor([[0.0, -1.0], [0.0, 7.0]])
+    mask = torch.tensor([[True, True], [True, False]])
+    out = rl_loss(logits, ref, values, actions, rewards, mask, alpha=0.25, gamma=1.0, value_coef=0.5)
+    # returns: row0 [-1, -1]; row1 [0, (masked)]
+    # raw advantages over valid tokens: [-1, -1, -1]; all equal -> normalised to 0
+    assert out.pg.item() == pytest.approx(0.0, abs=1e-6)
+    assert out.kl.item() == pytest.approx(0.0, abs=1e-7)
+    # value loss: ((0+1)^2 + (0+1)^2 + (1-0)^2) / batch 2 = 1.5
+    assert out.value.item() == pytest.approx(1.5)
+    assert out.total.item() == pytest.approx(0.5 * 1.5)
+    assert out.entropy.item() == pytest.approx(math.log(2), abs=1e-6)
+    out.total.backward()
+    assert values.grad is not None and logits.grad is not None
+
+
+def test_policy_gradient_sign_and_scale():
+    # One step: raw advantages [+1, -1] normalise to [+1, -1]; pg = -(logp_a * A) summed / batch.
+    logits = torch.tensor([[[0.0, 0.0]], [[0.0, 0.0]]], requires_grad=True)
+    actions = torch.tensor([[0], [0]])
+    rewards = torch.tensor([[1.0], [-1.0]])
+    mask = torch.ones(2, 1, dtype=torch.bool)
+    out = rl_loss(logits, logits.detach(), torch.zeros(2, 1), actions, rewards, mask, alpha=0.0, value_coef=0.0)
+    assert out.pg.item() == pytest.approx(-(math.log(0.5) * 1 + math.log(0.5) * -1) / 2, abs=1e-5)
+    out.total.backward()
+    # Gradient ascent on the good sequence: its action's logit gets a negative gradient (loss falls as it rises).
+    assert logits.grad[0, 0, 0] < 0 < logits.grad[1, 0, 0]
+
+
+def test_truncated_importance_weights():
+    logits = torch.zeros(1, 2, 2)
+    actions = torch.tensor([[0, 0]])
+    rewards = torch.tensor([[1.0, -1.0]])
+    mask = torch.ones(1, 2, dtype=torch.bool)
+    behaviour = torch.log(torch.tensor([[0.1, 0.9]]))  # ratios 5.0 and 0.556
+    out = rl_loss(logits, logits, torch.zeros(1, 2), actions, rewards, mask, alpha=0.0,
+                  behaviour_logprobs=behaviour, importance_clip=2.0)
+    assert out.importance_weight_mean.item() == pytest.approx((2.0 + 0.5 / 0.9) / 2, abs=1e-5)
