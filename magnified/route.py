@@ -23,6 +23,11 @@ def build_route(scene: Scene, max_projection_m: float = MAX_PROJECTION_M) -> Rou
     lane_xy, _ = scene.roadgraph.points(FeatureKind.LANE)
     xy = future.copy()
     if len(lane_xy) and valid.any():
+        # Only lane points near the future path can be nearest: cull by its bounding box first.
+        lo = future[valid].min(0) - max_projection_m
+        hi = future[valid].max(0) + max_projection_m
+        lane_xy = lane_xy[np.all((lane_xy >= lo) & (lane_xy <= hi), axis=1)]
+    if len(lane_xy) and valid.any():
         d2 = ((future[:, None, :] - lane_xy[None, :, :]) ** 2).sum(-1)  # (R, P)
         nearest = d2.argmin(axis=1)
         near_ok = np.sqrt(d2[np.arange(len(future)), nearest]) <= max_projection_m

@@ -1,0 +1,45 @@
+"""`python -m actors --n N`: start N actor processes against the learner."""
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import signal
+import sys
+
+from magnified.config import add_config_args, config_from_args
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m actors", description=__doc__)
+    p.add_argument("--n", type=int, default=None, help="actor processes to start (default: actor.num_actors)")
+    p.add_argument("--scenes", default=None, help="glob of scene shards to sample (default: data.train_glob)")
+    p.add_argument("--run", default="", help="run name to join (default: the single learner that is alive)")
+    add_config_args(p)
+    args = p.parse_args(argv)
+    cfg = config_from_args(args)
+    n = args.n or cfg.actor.num_actors
+    scenes = args.scenes or cfg.data.train_glob
+    run = args.run or cfg.transport.run
+    from actors.actor import actor_main
+
+    ctx = mp.get_context("spawn")  # torch and zenoh do not survive fork
+    procs = [ctx.Process(target=actor_main, args=(i, n, cfg, scenes, run), name=f"actor{i}") for i in range(n)]
+    for proc in procs:
+        proc.start()
+
+    def _forward(signum, frame):
+        for proc in procs:
+            if proc.is_alive():
+                proc.terminate()
+
+    signal.signal(signal.SIGTERM, _forward)
+    signal.signal(signal.SIGINT, _forward)
+    for proc in procs:
+        proc.join()
+    codes = [proc.exitcode for proc in procs]
+    print(f"actors finished with exit codes {codes}", file=sys.stderr)
+    return 0 if all(c in (0, -signal.SIGTERM) for c in codes) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

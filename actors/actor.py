@@ -1,0 +1,129 @@
+"""One actor process: pull weights, sample scenes, plan, score per token, publish rollouts."""
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import time
+
+import numpy as np
+import torch
+
+from magnified.config import Config
+from magnified.planner import ModelPlanner
+from magnified.rewards import Reward
+from magnified.scoring import collect_rollouts
+from magnified.transport import ActorEndpoint, find_learner_runs, open_session
+from magnified.weights import policy_from_weights, unpack_weights
+
+log = logging.getLogger("actors")
+
+
+class LearnerNotFound(RuntimeError):
+    """No learner (or more than one) is alive to join."""
+
+
+def resolve_run(session, run: str, timeout_s: float) -> str:
+    """The run to join: `run` if given; else the single learner alive (refuse when several)."""
+    if run:
+        return run
+    deadline, delay = time.monotonic() + timeout_s, 0.5
+    while True:
+        runs = sorted(find_learner_runs(session))
+        if len(runs) == 1:
+            return runs[0]
+        if len(runs) > 1:
+            raise LearnerNotFound(f"several learners are alive ({', '.join(runs)}): pass --run NAME")
+        if time.monotonic() > deadline:
+            raise LearnerNotFound(f"no learner found within {timeout_s:.0f} s: start `python -m learner` first")
+        log.info("waiting for a learner to appear (retry in %.1f s)", delay)
+        time.sleep(delay)
+        delay = min(delay * 2, 5.0)
+
+
+def scene_shard(num_scenes: int, index: int, count: int) -> np.ndarray:
+    """Actor `index` of `count` samples from every count-th scene (all scenes when there are fewer)."""
+    shard = np.arange(index, num_scenes, count)
+    return shard if len(shard) else np.arange(num_scenes)
+
+
+class Actor:
+    """Plans on sampled scenes with the latest weights it pulled and publishes scored rollouts."""
+
+    def __init__(self, endpoint: ActorEndpoint, dataset, index: int, count: int, cfg: Config, run: str):
+        self.endpoint, self.dataset, self.cfg, self.run = endpoint, dataset, cfg, run
+        self.actor_id = endpoint.actor_id
+        self.seed = cfg.actor.seed + index
+        self.rng = np.random.default_rng(self.seed)
+        self.generator = torch.Generator().manual_seed(self.seed)
+        self.shard = scene_shard(len(dataset), index, count)
+        self.version, self.planner, self.reward = -1, None, None
+        self.sent, self.started = 0, time.monotonic()
+
+    def pull(self) -> None:
+        """Fetch, verify and load the learner's latest weights."""
+        version, blob = self.endpoint.pull_weights()
+        if self.planner is None:
+            policy, tokenizer, wcfg, _ = policy_from_weights(blob, device="cpu")
+            # Model inputs, sampling temperature and the reward follow the learner's config.
+            self.planner = ModelPlanner(policy, tokenizer, wcfg)
+            self.reward = Reward(wcfg.reward)
+        else:
+            state, _, _, _ = unpack_weights(blob)
+            self.planner.policy.load_state_dict(state)
+        self.version = version
+
+    def iteration(self) -> int:
+        """Sample a batch of scenes, plan, score, publish; returns rollouts sent."""
+        picks = self.rng.choice(self.shard, size=self.cfg.actor.scenes_per_batch)
+        rollouts = collect_rollouts(self.planner, self.reward, [self.dataset[int(i)] for i in picks],
+                                    samples_per_scene=self.cfg.actor.samples_per_scene, run=self.run,
+                                    actor_id=self.actor_id, policy_version=self.version, seed=self.seed,
+                                    generator=self.generator)
+        self.endpoint.send_rollouts(rollouts)
+        self.sent += len(rollouts)
+        return len(rollouts)
+
+    def run_loop(self, should_stop) -> None:
+        self.pull()
+        last_print = 0.0
+        while not should_stop():
+            status = self.endpoint.learner_status()
+            if status is not None and status.get("stop"):
+                log.info("%s: the learner says stop", self.actor_id)
+                break
+            announced = self.endpoint.latest_announced_version()
+            if announced is not None and announced > self.version:
+                self.pull()
+            self.iteration()
+            now = time.monotonic()
+            if now - last_print > 5.0:
+                rate = self.sent / max(now - self.started, 1e-9)
+                lag = (announced - self.version) if announced is not None else 0
+                log.info("%s: %d rollouts (%.1f/s), policy version %d, lag %d", self.actor_id, self.sent, rate,
+                         self.version, lag)
+                last_print = now
+
+
+def actor_main(index: int, count: int, cfg: Config, scenes: str, run: str) -> None:
+    """Entry point of actor process `index` of `count` (run under multiprocessing spawn)."""
+    from sim.womd import SceneDataset
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s", datefmt="%H:%M:%S")
+    torch.set_num_threads(1)
+    stopping = {"flag": False}
+
+    def _stop(signum, frame):
+        stopping["flag"] = True
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    dataset = SceneDataset(scenes)
+    with open_session(cfg.transport, "actor") as session:
+        run = resolve_run(session, run, cfg.actor.connect_timeout_s)
+        actor_id = f"actor{index}-{os.getpid()}"
+        with ActorEndpoint(session, run, actor_id) as endpoint:
+            endpoint.wait_for_learner(cfg.actor.connect_timeout_s)
+            log.info("%s joined run %r with %d scenes", actor_id, run, len(dataset))
+            Actor(endpoint, dataset, index, count, cfg, run).run_loop(lambda: stopping["flag"])
+    log.info("actor %d stopped", index)

@@ -1,0 +1,210 @@
+"""The RLFT learner process: intake rollouts over Zenoh, train, publish weights, checkpoint, archive."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import signal
+import time
+from collections import Counter, deque
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from learner.learner import RLFTLearner, frozen_copy, reset_value_head, rollouts_to_batch
+from magnified.archive import ArchiveWriter
+from magnified.checkpoint import (checkpoint_dir, latest_checkpoint, load_checkpoint, load_optimizer_state,
+                                  read_state, save_checkpoint)
+from magnified.config import Config, to_dict
+from magnified.rollout import RolloutData
+from magnified.weights import pack_weights
+
+log = logging.getLogger("learner")
+
+
+class NoCheckpoint(SystemExit):
+    pass
+
+
+def rlft_config(ckpt_cfg: Config, cli_cfg: Config) -> Config:
+    """Model inputs come from the SFT checkpoint; RL, reward, transport, actors and eval from the command."""
+    return dataclasses.replace(ckpt_cfg, rl=cli_cfg.rl, reward=cli_cfg.reward, transport=cli_cfg.transport,
+                               actor=cli_cfg.actor, eval=cli_cfg.eval, data=cli_cfg.data)
+
+
+def find_init(init: str | None, sft_dir: str = "runs/sft") -> Path:
+    if init:
+        return Path(init)
+    found = latest_checkpoint(sft_dir)
+    if found is None:
+        raise NoCheckpoint(f"no SFT checkpoint under {sft_dir}/checkpoints. Make one first:\n"
+                           f"  python -m sim.make_scenes\n  python -m learner --stage sft --out {sft_dir}\n"
+                           f"or pass --init CKPT.")
+    return found
+
+
+class StalenessFilter:
+    """Drops rollouts more than `max_lag` versions behind the learner, counting them and their lags."""
+
+    def __init__(self, max_lag: int):
+        self.max_lag = max_lag
+        self.dropped = 0
+        self.lags: deque[int] = deque(maxlen=4096)
+
+    def keep(self, rollouts: list[RolloutData], version: int) -> list[RolloutData]:
+        kept = []
+        for r in rollouts:
+            lag = version - r.policy_version
+            if lag > self.max_lag or lag < 0:
+                self.dropped += 1
+            else:
+                self.lags.append(lag)
+                kept.append(r)
+        return kept
+
+
+class RLFTWorker:
+    """Event loop around RLFTLearner: intake, staleness, update, weight sync, logs, checkpoints."""
+
+    def __init__(self, cfg: Config, init: Path, out: Path, resume: bool, max_steps: int | None):
+        self.out = out
+        self.run = cfg.transport.run or out.name
+        resume_from = latest_checkpoint(out) if resume else None
+        policy, self.tokenizer, ckpt_cfg, _ = load_checkpoint(resume_from or init)
+        self.cfg = rlft_config(ckpt_cfg, cfg)
+        self.init = init
+        if resume_from is not None:
+            state = read_state(resume_from)
+            self.init = Path(state.get("init", str(init)))
+            step, self.version = int(state["step"]), int(state["policy_version"])
+            log.info("resuming from %s: step %d, policy version %d", resume_from, step, self.version)
+        else:
+            reset_value_head(policy)
+            step, self.version = 0, 0
+        reference, _, _, _ = load_checkpoint(self.init, device=policy.device)
+        self.learner = RLFTLearner(policy, frozen_copy(reference), self.cfg, step=step)
+        if resume_from is not None and (Path(resume_from) / "optimizer.safetensors").exists():
+            load_optimizer_state(resume_from, self.learner.optimizer)
+        self.max_steps = max_steps or self.cfg.rl.steps
+        self.staleness = StalenessFilter(self.cfg.rl.max_policy_lag)
+        self.stop_requested = False
+        self.rollouts_seen = 0
+        self.actors_seen: Counter[str] = Counter()
+
+    @property
+    def step(self) -> int:
+        return self.learner.step_count
+
+    def weights(self) -> bytes:
+        return pack_weights(self.learner.policy, self.tokenizer, self.cfg, self.version)
+
+    def save(self) -> Path:
+        path = checkpoint_dir(self.out, self.step)
+        state = {"step": self.step, "policy_version": self.version, "init": str(self.init), "stage": "rlft",
+                 "rollouts_seen": self.rollouts_seen}
+        save_checkpoint(path, self.learner.policy, self.tokenizer, self.cfg, state, optimizer=self.learner.optimizer)
+        log.info("checkpoint %s", path)
+        return path
+
+    def gather(self, endpoint, timeout_s: float = 1.0) -> list[RolloutData]:
+        """Block until a batch of fresh rollouts is in (or a stop is requested)."""
+        need, got = self.cfg.rl.batch_size, []
+        while len(got) < need and not self.stop_requested:
+            fresh = endpoint.take(need - len(got), timeout_s=timeout_s)
+            got += self.staleness.keep(fresh, self.version)
+        return got
+
+    def train(self, endpoint, archive, writer) -> None:
+        from tqdm import tqdm
+
+        endpoint.publish_weights(self.weights(), self.version)
+        bar = tqdm(total=self.max_steps, initial=self.step, desc="rlft", unit="step", dynamic_ncols=True)
+        started, last = time.monotonic(), time.monotonic()
+        while self.step < self.max_steps and not self.stop_requested:
+            rollouts = self.gather(endpoint)
+            if self.stop_requested:
+                break
+            archive.write(rollouts)
+            self.rollouts_seen += len(rollouts)
+            self.actors_seen.update(r.actor_id for r in rollouts)
+            lags = [self.version - r.policy_version for r in rollouts]
+            stats = self.learner.step(rollouts_to_batch(rollouts, self.tokenizer.pad_id))
+            if self.step % self.cfg.rl.sync_every == 0:
+                self.version += 1
+                endpoint.publish_weights(self.weights(), self.version)
+            now = time.monotonic()
+            self.log_step(writer, stats, rollouts, lags, endpoint, len(rollouts) / max(now - last, 1e-9))
+            last = now
+            if self.step % self.cfg.rl.ckpt_every == 0:
+                self.save()
+            endpoint.publish_status(self.status(endpoint, stop=False))
+            bar.update(1)
+            bar.set_postfix(loss=f"{stats['total']:.3f}", kl=f"{stats['kl_per_token']:.4f}", v=self.version,
+                            actors=len(self.actors_seen))
+        bar.close()
+        self.save()
+        log.info("trained %d steps in %.0f s on %d rollouts from %d actors", self.step, time.monotonic() - started,
+                 self.rollouts_seen, len(self.actors_seen))
+
+    def status(self, endpoint, stop: bool) -> dict:
+        return {"run": self.run, "step": self.step, "policy_version": self.version, "stop": stop,
+                "queue_depth": endpoint.queue_depth(), "max_steps": self.max_steps}
+
+    def log_step(self, writer, stats: dict, rollouts: list[RolloutData], lags: list[int], endpoint,
+                 rate: float) -> None:
+        s = self.step
+        for k, v in stats.items():
+            writer.add_scalar(f"loss/{k}" if not k.startswith("time_") else f"time/{k}", v, s)
+        terms: Counter[str] = Counter()
+        for r in rollouts:
+            terms.update(r.reward_terms)
+        for k, v in terms.items():
+            writer.add_scalar(f"reward/{k}", v / len(rollouts), s)
+        writer.add_scalar("plans/overlap_rate", float(np.mean([(r.overlap_counts > 0).any() for r in rollouts])), s)
+        writer.add_scalar("plans/offroad_rate", float(np.mean([r.offroad.any() for r in rollouts])), s)
+        writer.add_scalar("plans/parse_ok_rate", float(np.mean([r.parse_ok for r in rollouts])), s)
+        writer.add_scalar("plans/return", float(np.mean([r.token_rewards.sum() for r in rollouts])), s)
+        writer.add_histogram("intake/policy_lag", np.asarray(lags), s)
+        writer.add_scalar("intake/rollouts_per_s", rate, s)
+        writer.add_scalar("intake/dropped_stale", self.staleness.dropped, s)
+        writer.add_scalar("intake/live_actors", len(endpoint.live_actors()), s)
+        for reason, n in endpoint.rejected().items():
+            writer.add_scalar(f"intake/rejected_{reason}", n, s)
+        writer.add_scalar("policy_version", self.version, s)
+
+
+def main(args, cli_cfg: Config) -> int:
+    """`python -m learner --stage rlft`: serve the actors and train."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    from magnified.rollout import RolloutLimits
+    from magnified.transport import LearnerEndpoint, open_session
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s", datefmt="%H:%M:%S")
+    out = Path(args.out or "runs/rlft")
+    worker = RLFTWorker(cli_cfg, find_init(getattr(args, "init", None)), out, bool(args.resume), args.max_steps)
+    torch.manual_seed(worker.cfg.rl.seed + worker.step)
+
+    def _stop(signum, frame):
+        log.info("signal %d: checkpointing and stopping", signum)
+        worker.stop_requested = True
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(to_dict(worker.cfg), indent=1))
+    limits = RolloutLimits.from_config(worker.cfg, worker.tokenizer.vocab_size)
+    log.info("run %r: learner listening on %s, init %s", worker.run, ", ".join(cli_cfg.transport.listen), worker.init)
+    with open_session(worker.cfg.transport, "learner") as session, \
+            LearnerEndpoint(session, worker.run, limits=limits, queue_size=worker.cfg.rl.queue_size) as endpoint, \
+            ArchiveWriter(out, to_dict(worker.cfg)) as archive, \
+            SummaryWriter(str(out / "tb")) as writer:
+        try:
+            worker.train(endpoint, archive, writer)
+        finally:
+            endpoint.publish_status(worker.status(endpoint, stop=True))
+            time.sleep(1.0)  # let actors see the stop flag before the session closes
+        log.info("rejected messages: %s; stale rollouts dropped: %d", dict(endpoint.rejected()),
+                 worker.staleness.dropped)
+    return 0

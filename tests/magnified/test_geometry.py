@@ -1,0 +1,123 @@
+"""Tests for magnified.geometry: boxes, separating-axis overlap and signed edge distance against shapely."""
+import numpy as np
+import pytest
+import shapely
+
+from magnified import geometry
+from magnified.geometry import box_corners, boxes_overlap, plan_headings, signed_distance_to_edges
+from tests.fixtures import convex_polygon, ring_segments
+
+
+def _polys(corners: np.ndarray) -> np.ndarray:
+    return shapely.polygons(corners.reshape(-1, 4, 2))
+
+
+def _random_boxes(rng: np.random.Generator, n: int, spread: float) -> np.ndarray:
+    return box_corners(rng.uniform(-spread, spread, n), rng.uniform(-spread, spread, n), rng.uniform(-np.pi, np.pi, n),
+                       rng.uniform(0.3, 6.0, n), rng.uniform(0.2, 3.0, n))  # (n, 4, 2)
+
+
+def test_box_corners_axis_aligned_and_rotated():
+    c = box_corners(1.0, 2.0, 0.0, 4.0, 2.0)
+    np.testing.assert_allclose(c, [[3, 3], [-1, 3], [-1, 1], [3, 1]])
+    r = box_corners(0.0, 0.0, np.pi / 2, 4.0, 2.0)
+    np.testing.assert_allclose(r, [[-1, 2], [-1, -2], [1, -2], [1, 2]], atol=1e-12)
+    assert box_corners(np.zeros((3, 5)), 0.0, 0.0, 4.0, np.ones(5)).shape == (3, 5, 4, 2)
+    assert shapely.polygons(c).area == pytest.approx(8.0)
+
+
+def test_overlap_matches_shapely_on_random_pairs():
+    rng = np.random.default_rng(0)
+    n = 3000
+    a, b = _random_boxes(rng, n, 4.0), _random_boxes(rng, n, 4.0)
+    ours = boxes_overlap(a, b)  # (n,)
+    ref = shapely.relate_pattern(_polys(a), _polys(b), "T********")  # interiors intersect
+    assert 0.2 * n < ours.sum() < 0.8 * n  # both outcomes well represented
+    np.testing.assert_array_equal(ours, ref)
+
+
+def test_touching_boxes_do_not_overlap():
+    a = box_corners(0.0, 0.0, 0.0, 4.0, 2.0)
+    assert not boxes_overlap(a, box_corners(4.0, 0.0, 0.0, 4.0, 2.0))  # edge to edge
+    assert not boxes_overlap(a, box_corners(4.0, 2.0, 0.0, 4.0, 2.0))  # corner to corner
+    assert boxes_overlap(a, box_corners(3.999, 0.0, 0.0, 4.0, 2.0))
+    assert boxes_overlap(a, box_corners(0.0, 0.0, 0.0, 1.0, 1.0))  # containment
+    assert not boxes_overlap(a, box_corners(0.0, 0.0, 0.0, 0.0, 1.0))  # zero-area box
+
+
+def test_overlap_broadcasts():
+    a = box_corners(np.zeros((2, 1)), 0.0, 0.0, 4.0, 2.0)  # (2, 1, 4, 2)
+    b = box_corners(np.array([0.0, 3.0, 10.0]), 0.0, 0.0, 4.0, 2.0)  # (3, 4, 2)
+    assert boxes_overlap(a, b).tolist() == [[True, True, False]] * 2
+
+
+def test_plan_headings_tangent_and_stops():
+    xy = np.array([[1, 0], [2, 0], [2, 1], [2, 2], [2, 2], [2, 2]], float)
+    h = plan_headings(xy, 0.3)
+    np.testing.assert_allclose(h[:2], [0.0, np.arctan2(1, 1)])
+    np.testing.assert_allclose(h[2:], np.pi / 2)  # held through the stop at (2, 2)
+    still = plan_headings(np.zeros((4, 2)), 0.7)
+    np.testing.assert_allclose(still, 0.7)  # never moved: keeps the initial heading
+    crawl = np.cumsum(np.full((5, 2), [0.01, 0.0]), axis=0)
+    np.testing.assert_allclose(plan_headings(crawl, -1.0), -1.0)  # below 0.05 m per step
+    batch = plan_headings(np.stack([xy, xy + 5.0]), np.array([0.3, 0.3]), origin_xy=np.array([[0, 0], [5, 5]]))
+    np.testing.assert_allclose(batch[0], batch[1])
+
+
+def test_signed_distance_matches_shapely_on_convex_polygons():
+    rng = np.random.default_rng(1)
+    for _ in range(30):
+        verts = convex_polygon(rng, int(rng.integers(3, 12)), 10.0)
+        poly = shapely.Polygon(verts)
+        segs = ring_segments(verts)
+        pts = np.concatenate([rng.uniform(-15, 15, (200, 2)),
+                              verts[rng.integers(0, len(verts), 200)] + rng.normal(0, 0.3, (200, 2))])
+        sd = signed_distance_to_edges(pts, segs)
+        np.testing.assert_allclose(np.abs(sd), shapely.distance(poly.exterior, shapely.points(pts)), atol=1e-9)
+        np.testing.assert_array_equal(sd > 0, ~shapely.covers(poly, shapely.points(pts)))
+
+
+def test_sign_is_robust_at_reflex_and_sharp_vertices():
+    rng = np.random.default_rng(2)
+    for _ in range(30):
+        # A star-shaped (non-convex) ring, counter-clockwise: both convex and reflex vertices.
+        n = int(rng.integers(5, 14))
+        ang = np.sort(rng.uniform(0, 2 * np.pi, n))
+        rad = rng.uniform(2.0, 10.0, n)
+        verts = np.stack([rad * np.cos(ang), rad * np.sin(ang)], 1)
+        poly = shapely.Polygon(verts)
+        if not poly.is_valid:
+            continue
+        pts = np.concatenate([rng.uniform(-12, 12, (300, 2)),
+                              verts[rng.integers(0, n, 300)] + rng.normal(0, 0.2, (300, 2))])
+        sd = signed_distance_to_edges(pts, ring_segments(verts))
+        np.testing.assert_array_equal(sd > 0, ~shapely.covers(poly, shapely.points(pts)))
+
+
+def test_flipping_edges_flips_sign():
+    rng = np.random.default_rng(3)
+    verts = convex_polygon(rng, 8, 10.0)
+    segs = ring_segments(verts)
+    pts = rng.uniform(-15, 15, (500, 2))
+    np.testing.assert_allclose(signed_distance_to_edges(pts, segs[:, ::-1]), -signed_distance_to_edges(pts, segs))
+
+
+def test_cell_path_equals_dense_path():
+    rng = np.random.default_rng(4)
+    x = np.linspace(-50, 150, 2001)
+    lower = np.stack([x, 3 * np.sin(x / 15) - 4], 1)
+    upper = np.stack([x[::-1], 3 * np.sin(x[::-1] / 15) + 4], 1)
+    segs = np.concatenate([np.stack([lower[:-1], lower[1:]], 1), np.stack([upper[:-1], upper[1:]], 1)])
+    pts = np.stack([rng.uniform(-60, 160, 2000), rng.uniform(-12, 12, 2000)], 1)
+    assert len(pts) * len(segs) > geometry._BRUTE_FORCE_PAIRS
+    fast = signed_distance_to_edges(pts, segs)  # above the dense threshold: cell pruning
+    dense = np.concatenate([geometry._nearest_signed(pts[i:i + 100], segs) for i in range(0, len(pts), 100)])
+    np.testing.assert_array_equal(fast, dense)
+
+
+def test_signed_distance_shapes_and_errors():
+    segs = np.array([[[0.0, 0.0], [10.0, 0.0]]])
+    sd = signed_distance_to_edges(np.array([[[5.0, 2.0], [5.0, -3.0]]]), segs)
+    np.testing.assert_allclose(sd, [[-2.0, 3.0]])  # left of the edge is the road: negative
+    with pytest.raises(ValueError, match="no road-edge segments"):
+        signed_distance_to_edges(np.zeros((3, 2)), np.zeros((0, 2, 2)))

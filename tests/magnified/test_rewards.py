@@ -1,0 +1,122 @@
+"""Tests for magnified.rewards: named terms, 10 Hz to waypoint windows, and token placement."""
+import numpy as np
+import pytest
+
+from magnified.config import RewardConfig
+from magnified.metrics import score_plans
+from magnified.rewards import (TERMS, Reward, RewardError, WaypointCosts, per_waypoint, register_term, token_rewards,
+                               waypoint_costs)
+from tests.fixtures import constant_velocity_plan, lead_braking_scene, logged_plan, scene_offroad_at, scene_with_overlap_at
+
+
+def _costs(overlap, offroad, valid=None, **kw):
+    n = len(overlap)
+    return WaypointCosts(overlap=np.array(overlap, np.int32), offroad=np.array(offroad, bool),
+                         valid=np.ones(n, bool) if valid is None else np.array(valid, bool), **kw)
+
+
+def test_default_reward_hand_worked():
+    # r_t = -(1 - w_o) c_t - w_o I_t with w_o = 0.5
+    terms = Reward(RewardConfig()).waypoint_rewards(_costs([0, 1, 2, 0], [0, 0, 1, 1]))
+    np.testing.assert_allclose(terms.total, [0.0, -0.5, -1.5, -0.5])
+    assert set(terms.terms) == {"overlap", "offroad"}
+    np.testing.assert_allclose(terms.terms["overlap"], [0.0, -0.5, -1.0, 0.0])
+    np.testing.assert_allclose(terms.terms["offroad"], [0.0, 0.0, -0.5, -0.5])
+    w = Reward(RewardConfig(w_o=0.8)).waypoint_rewards(_costs([3], [1]))
+    assert w.total[0] == pytest.approx(-(0.2 * 3 + 0.8))
+    assert w.total.dtype == np.float32
+
+
+def test_invalid_waypoints_get_zero():
+    terms = Reward().waypoint_rewards(_costs([1, 1, 1], [1, 1, 1], valid=[True, False, True]))
+    np.testing.assert_allclose(terms.total, [-1.0, 0.0, -1.0])
+
+
+def test_unknown_term_is_an_error_when_built():
+    with pytest.raises(RewardError, match="unknown reward term.*'overlapp'"):
+        Reward(weights={"overlapp": 1.0})
+    with pytest.raises(RewardError, match="already registered"):
+        register_term("overlap", TERMS["overlap"])
+
+
+def test_optional_terms_off_by_default_and_need_their_inputs():
+    assert set(Reward().weights) == {"overlap", "offroad"}
+    r = Reward(RewardConfig(comfort=0.1, progress=0.2, infeasibility=1.0))
+    with pytest.raises(RewardError, match="jerk"):
+        r.waypoint_rewards(_costs([0], [0]))
+    terms = r.waypoint_rewards(_costs([0, 1], [0, 0], jerk=np.array([2.0, -4.0]), progress=np.array([5.0, 1.0]),
+                                      infeasible=np.array([False, True])))
+    np.testing.assert_allclose(terms.terms["comfort"], [-0.2, -0.4])
+    np.testing.assert_allclose(terms.terms["progress"], [1.0, 0.2])
+    np.testing.assert_allclose(terms.terms["infeasibility"], [0.0, -1.0])
+    np.testing.assert_allclose(terms.total, np.sum(list(terms.terms.values()), axis=0))
+
+
+def test_per_waypoint_takes_the_max_over_each_window():
+    c = np.zeros(20, np.int32)
+    c[4] = 1  # step 5: the last step of waypoint 0's window (0, 5]
+    c[5] = 2  # step 6: the first step of waypoint 1's window
+    c[17] = 3
+    np.testing.assert_array_equal(per_waypoint(c, 5), [1, 2, 0, 3])
+    with pytest.raises(ValueError, match="windows of 3"):
+        per_waypoint(c, 3)
+
+
+def test_waypoint_costs_from_fixture_scenes():
+    scene = scene_with_overlap_at(t=7)  # first overlap at 10 Hz step 7 -> 2 Hz waypoint 1 (steps 6..10)
+    costs = score_plans(scene.in_ego_frame(), logged_plan(scene)[None])
+    wc = waypoint_costs(costs, 0, 5)
+    assert wc.num_waypoints == 16 and np.flatnonzero(wc.overlap)[0] == 1 and not wc.offroad.any()
+    scene = scene_offroad_at(t=11)  # 10 Hz step 11 -> waypoint 2
+    costs = score_plans(scene.in_ego_frame(), logged_plan(scene)[None])
+    wc = waypoint_costs(costs, 0, 5)
+    assert np.flatnonzero(wc.offroad)[0] == 2 and wc.offroad[2:].all()
+
+
+def test_waypoint_costs_fill_jerk_progress_and_infeasibility():
+    scene = lead_braking_scene()
+    ego = scene.in_ego_frame()
+    plan = constant_velocity_plan(scene)
+    costs = score_plans(ego, plan[None])
+    wc = waypoint_costs(costs, 0, 5, plan_10hz=plan, route_xy=ego.route.xy, route_valid=ego.route.valid,
+                        initial_speed=10.0)
+    np.testing.assert_allclose(wc.jerk, 0.0, atol=1e-6)  # constant velocity
+    np.testing.assert_allclose(wc.progress, 5.0, atol=1e-6)  # 10 m/s along a straight route, 0.5 s per waypoint
+    assert not wc.infeasible.any()
+
+
+def test_token_placement_hand_worked():
+    # "1.0, 2.0 and 3.0, 4.0 and 5.0, 6.0" in 12 tokens; waypoints end on tokens 3, 7, 11.
+    r = token_rewards(np.array([-0.5, 0.0, -1.5]), np.array([3, 7, 11]), 12, None, 1.0)
+    expect = np.zeros(12, np.float32)
+    expect[3], expect[11] = -0.5, -1.5
+    np.testing.assert_array_equal(r, expect)
+    assert r.dtype == np.float32
+
+
+def test_parse_failure_penalty_on_the_failing_token():
+    # Two waypoints parsed, parsing fails on token 9 of 10.
+    r = token_rewards(np.array([-1.0, -0.5]), np.array([3, 7]), 10, 9, 2.0)
+    expect = np.zeros(10)
+    expect[3], expect[7], expect[9] = -1.0, -0.5, -2.0
+    np.testing.assert_allclose(r, expect)
+    # Failure before any waypoint (nothing parsed).
+    np.testing.assert_allclose(token_rewards(np.zeros(0), np.zeros(0, int), 4, 0, 1.0), [-1.0, 0, 0, 0])
+
+
+def test_sequence_level_puts_the_sum_on_the_last_token():
+    r = token_rewards(np.array([-1.0, -0.5]), np.array([3, 7]), 10, 9, 2.0, level="sequence")
+    expect = np.zeros(10)
+    expect[-1] = -3.5
+    np.testing.assert_allclose(r, expect)
+    reward = Reward(RewardConfig(level="sequence", parse_failure_penalty=0.25))
+    np.testing.assert_allclose(reward.token_rewards(np.array([-1.0]), np.array([2]), 5, 4), [0, 0, 0, 0, -1.25])
+
+
+def test_token_rewards_reject_bad_indices():
+    with pytest.raises(ValueError, match="outside an output of 4"):
+        token_rewards(np.array([1.0]), np.array([4]), 4, None, 1.0)
+    with pytest.raises(ValueError, match="2 waypoint rewards but 1"):
+        token_rewards(np.array([1.0, 2.0]), np.array([1]), 4, None, 1.0)
+    with pytest.raises(ValueError, match="failure token"):
+        token_rewards(np.array([1.0]), np.array([1]), 4, 7, 1.0)

@@ -1,0 +1,160 @@
+"""Rollout schema: exact round trips, every rejection reason, and a decoder that never raises."""
+import struct
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from magnified.rollout import (REJECT_REASONS, SCHEMA_VERSION, RolloutData, decode_rollouts, encode_png,
+                               encode_rollouts, example_rollout, messages, png_size)
+
+VOCAB = 512
+RASTER = 128
+
+
+def _decode(payload, **kw):
+    return decode_rollouts(payload, VOCAB, RASTER, **kw)
+
+
+def _tampered(**fields):
+    """A serialised single Rollout with some proto fields overwritten."""
+    msg = example_rollout(3).to_proto()
+    for name, value in fields.items():
+        setattr(msg, name, value)
+    return msg.SerializeToString()
+
+
+def test_batch_round_trip_is_exact():
+    rollouts = [example_rollout(i, actor_id=f"a{i % 2}", policy_version=i) for i in range(5)]
+    decoded, rejected = _decode(encode_rollouts(rollouts))
+    assert rejected == {}
+    assert len(decoded) == 5
+    assert all(a.equals(b) for a, b in zip(rollouts, decoded))
+    assert [r.policy_version for r in decoded] == [0, 1, 2, 3, 4]
+
+
+def test_single_rollout_message_decodes_too():
+    r = example_rollout(7, num_agents=0, num_waypoints=0, num_tokens=1)
+    payload = r.to_proto().SerializeToString()
+    assert payload[0] == 0x08 and encode_rollouts([r])[0] == 0x0A
+    decoded, rejected = _decode(payload)
+    assert rejected == {} and decoded[0].equals(r)
+
+
+def test_raster_png_keeps_rgb_order():
+    r = example_rollout(1)
+    png = r.to_proto().raster_png
+    bgr = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    assert np.array_equal(bgr[:, :, 2], r.raster[:, :, 0])  # red channel = roadgraph
+    assert png_size(png) == (RASTER, RASTER)
+
+
+def test_rolloutdata_rejects_bad_shapes():
+    r = example_rollout(0)
+    with pytest.raises(ValueError, match="token_rewards"):
+        RolloutData(**{**r.__dict__, "token_rewards": r.token_rewards[:-1]})
+    with pytest.raises(ValueError, match="waypoints"):
+        RolloutData(**{**r.__dict__, "waypoints": np.zeros((4, 3))})
+
+
+NAN = struct.pack("<f", float("nan"))
+INF = struct.pack("<f", float("inf"))
+GOOD = example_rollout(3).to_proto()
+T, K = len(GOOD.output_ids) // 4, GOOD.num_waypoints
+
+
+@pytest.mark.parametrize("payload, reason", [
+    (b"\x0a\xff\xff\xff\x0f", "decode"),                                      # truncated batch
+    (b"\x08\x01\x12\x05ab", "decode"),                                        # truncated rollout
+    (b"", "decode"),
+    (_tampered(raster_png=b"not a png at all" * 4), "decode"),
+    (_tampered(schema_version=SCHEMA_VERSION + 1), "schema_version"),
+    (_tampered(token_rewards=NAN + GOOD.token_rewards[4:]), "nonfinite"),
+    (_tampered(sample_logprobs=GOOD.sample_logprobs[:-4] + INF), "nonfinite"),
+    (_tampered(waypoints=NAN * (2 * K)), "nonfinite"),
+    (_tampered(agent_boxes=INF + GOOD.agent_boxes[4:]), "nonfinite"),
+    (_tampered(output_ids=struct.pack("<i", VOCAB) + GOOD.output_ids[4:]), "token_out_of_vocab"),
+    (_tampered(prompt_ids=struct.pack("<i", -1) + GOOD.prompt_ids[4:]), "token_out_of_vocab"),
+    (_tampered(sample_logprobs=GOOD.sample_logprobs[:-4]), "length_mismatch"),
+    (_tampered(output_ids=GOOD.output_ids + b"\x00"), "length_mismatch"),
+    (_tampered(num_waypoints=K + 1), "length_mismatch"),
+    (_tampered(offroad=GOOD.offroad[:-1]), "length_mismatch"),
+    (_tampered(raster_height=RASTER - 1), "length_mismatch"),                 # PNG header disagrees
+    (_tampered(num_agents=GOOD.num_agents + 1), "length_mismatch"),
+    (_tampered(raster_height=RASTER * 100, raster_width=RASTER * 100), "oversized"),
+    (_tampered(num_waypoints=2**31), "oversized"),                            # huge declared length
+    (_tampered(output_ids=b"\x00" * 4 * 10_000), "oversized"),
+    (_tampered(actor_id="x" * 10_000), "oversized"),
+])
+def test_each_rejection_reason(payload, reason):
+    assert reason in REJECT_REASONS
+    decoded, rejected = _decode(payload)
+    assert decoded == []
+    assert rejected == {reason: 1}
+
+
+def test_png_bomb_is_refused_before_decoding():
+    """A tiny PNG whose header claims 60000x60000 px is refused from the declared size alone."""
+    png = bytearray(encode_png(np.zeros((8, 8, 3), np.uint8)))
+    png[16:24] = struct.pack(">II", 60000, 60000)
+    _, rejected = _decode(_tampered(raster_png=bytes(png), raster_height=60000, raster_width=60000))
+    assert rejected == {"oversized": 1}
+    _, rejected = _decode(_tampered(raster_png=bytes(png)))  # declared 128x128, header says otherwise
+    assert rejected == {"length_mismatch": 1}
+
+
+def test_payload_and_batch_limits():
+    payload = encode_rollouts([example_rollout(i) for i in range(3)])
+    assert _decode(payload, max_payload_bytes=len(payload) - 1)[1] == {"oversized": 1}
+    assert _decode(payload, max_batch=2)[1] == {"oversized": 1}
+
+
+def test_bad_rollouts_in_a_batch_do_not_spoil_good_ones():
+    batch = messages()["magnified.RolloutBatch"]()
+    batch.rollouts.add().CopyFrom(GOOD)
+    bad = batch.rollouts.add()
+    bad.CopyFrom(GOOD)
+    bad.schema_version = 99
+    nan = batch.rollouts.add()
+    nan.CopyFrom(GOOD)
+    nan.token_rewards = NAN * T
+    batch.rollouts.add().CopyFrom(GOOD)
+    decoded, rejected = _decode(batch.SerializeToString())
+    assert len(decoded) == 2
+    assert rejected == {"schema_version": 1, "nonfinite": 1}
+
+
+def test_vocab_check_can_be_skipped():
+    payload = _tampered(output_ids=struct.pack("<i", 10**6) + GOOD.output_ids[4:])
+    decoded, rejected = decode_rollouts(payload, None, RASTER)
+    assert len(decoded) == 1 and rejected == {}
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.binary(max_size=2048))
+def test_random_bytes_never_raise(payload):
+    decoded, rejected = _decode(payload)
+    assert set(rejected) <= set(REJECT_REASONS)
+    for r in decoded:
+        r.validate()
+
+
+VALID = encode_rollouts([example_rollout(11), example_rollout(12)])
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.tuples(st.integers(0, len(VALID) - 1), st.integers(0, 255)), min_size=1, max_size=8),
+       st.integers(1, len(VALID)))
+def test_mutated_payloads_never_raise(flips, cut):
+    payload = bytearray(VALID[:cut])
+    for pos, value in flips:
+        if pos < len(payload):
+            payload[pos] = value
+    decoded, rejected = _decode(bytes(payload))
+    assert set(rejected) <= set(REJECT_REASONS)
+    assert len(decoded) + sum(rejected.values()) >= 1  # every message is either kept or counted
+    for r in decoded:
+        r.validate()
+        assert np.isfinite(r.token_rewards).all() and (r.output_ids < VOCAB).all()
