@@ -92,8 +92,12 @@ class RLFTLearner:
 
     def __init__(self, policy, reference, cfg: Config, step: int = 0):
         self.policy, self.reference, self.cfg, self.step_count = policy, reference, cfg, step
-        self.optimizer = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad],
-                                           lr=rl_lr(step, cfg), weight_decay=0.0)
+        head = {id(p) for p in policy.value_head.parameters()}
+        self.value_params = [p for p in policy.value_head.parameters() if p.requires_grad]
+        self.policy_params = [p for p in policy.parameters() if p.requires_grad and id(p) not in head]
+        # The policy and the value head are clipped separately (see step).
+        self.optimizer = torch.optim.AdamW(self.policy_params + self.value_params, lr=rl_lr(step, cfg),
+                                           weight_decay=0.0)
 
     def step(self, batch: RLBatch) -> dict[str, float]:
         """Train on one batch; returns loss terms, grad norm, learning rate and the time split [s]."""
@@ -108,19 +112,23 @@ class RLFTLearner:
             ref_out = self.reference(batch.images, batch.prompt_ids, batch.prompt_mask, batch.actions)
         t1 = time.perf_counter()
         out = self.policy(batch.images, batch.prompt_ids, batch.prompt_mask, batch.actions)
+        # V_phi reads detached decoder states: the value loss trains the head only, so its scale
+        # (returns of several units) never swamps the policy gradient under one norm clip.
+        values = self.policy.value_head(out.hidden.detach()).squeeze(-1)  # (B, L)
         t2 = time.perf_counter()
-        loss = rl_loss(out.logits, ref_out.logits, out.values, batch.actions, batch.rewards, batch.mask,
+        loss = rl_loss(out.logits, ref_out.logits, values, batch.actions, batch.rewards, batch.mask,
                        alpha=cfg.rl.alpha, gamma=cfg.rl.gamma, value_coef=cfg.rl.value_coef,
                        kl_estimator=cfg.rl.kl_estimator, behaviour_logprobs=batch.behaviour_logprobs,
                        importance_clip=cfg.rl.importance_clip)
         t3 = time.perf_counter()
         self.optimizer.zero_grad(set_to_none=True)
         loss.total.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.rl.grad_clip)
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.policy_params, cfg.rl.grad_clip)
+        value_grad_norm = torch.nn.utils.clip_grad_norm_(self.value_params, cfg.rl.grad_clip)
         self.optimizer.step()
         t4 = time.perf_counter()
         self.step_count += 1
         stats = loss.scalars()
-        stats.update(grad_norm=float(grad_norm), lr=lr, time_reference_s=t1 - t0, time_forward_s=t2 - t1,
+        stats.update(grad_norm=float(grad_norm), value_grad_norm=float(value_grad_norm), lr=lr, time_reference_s=t1 - t0, time_forward_s=t2 - t1,
                      time_loss_s=t3 - t2, time_backward_s=t4 - t3)
         return stats

@@ -86,7 +86,7 @@ def test_content_counts_and_agent_order():
     assert content.past_valid.tolist() == [False] + [True] * 11
     assert content.past_acceleration_valid.tolist() == [False, False] + [True] * 10
     np.testing.assert_allclose(content.past_xy[-1], 0.0, atol=1e-9)  # the current position is the origin
-    np.testing.assert_allclose(content.past_acceleration[2:, 0], 1.36, atol=1e-3)
+    np.testing.assert_allclose(content.past_acceleration[3:, 0], 1.36, atol=1e-3)  # [2]: the fixture's one-sided first velocity
 
 
 def test_no_agents_and_no_route_write_none():
@@ -97,10 +97,10 @@ def test_no_agents_and_no_route_write_none():
 
 
 def _turning_scene(sign: float):
-    """Straight for 1 s of history, then a 10 m-radius arc to the left (sign 1) or right (-1)."""
+    """Straight for 1 s of history, then a 40 m-radius arc (92 degrees in 8 s) to the left (sign 1) or right (-1)."""
     s = np.maximum(TIMES, 0.0) * 8.0  # arc length after t0 [m]
-    ego = np.stack([np.where(TIMES < 0, 8.0 * TIMES, 10.0 * np.sin(s / 10.0)),
-                    np.where(TIMES < 0, 0.0, sign * 10.0 * (1 - np.cos(s / 10.0)))], axis=1)
+    ego = np.stack([np.where(TIMES < 0, 8.0 * TIMES, 40.0 * np.sin(s / 40.0)),
+                    np.where(TIMES < 0, 0.0, sign * 40.0 * (1 - np.cos(s / 40.0)))], axis=1)
     return straight_road_scene(ego_xy=ego)
 
 

@@ -1,0 +1,345 @@
+"""The SFT stage: teacher-forced training on logged driving, open-loop eval, checkpoints and resume."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from magnified.checkpoint import (CheckpointError, checkpoint_dir, latest_checkpoint, load_checkpoint,
+                                  load_optimizer_state, restore_rng, save_checkpoint)
+from magnified.config import Config, SFTConfig
+from magnified.inputs import collate, make_example
+from magnified.metrics import ade_fde, logged_future
+from magnified.policy import Policy, build_policy, pick_device, sft_loss
+from magnified.route import with_route
+from magnified.scene import Scene
+from magnified.tokenizer import build_tokenizer
+from magnified.trajectory_text import decode_plan, upsample
+
+EVAL_KEYS = ("ade_3s", "ade_5s", "ade_8s", "fde_3s", "fde_5s", "fde_8s", "parse_failure_rate")
+
+
+def lr_at(step: int, sft: SFTConfig) -> float:
+    """The paper's schedule for update `step` (1-based): linear warm-up to lr_peak over
+    warmup_steps, then lr_peak * sqrt(decay_scale_steps / step)."""
+    if step <= sft.warmup_steps:
+        return sft.lr_peak * step / max(sft.warmup_steps, 1)
+    return sft.lr_peak * math.sqrt(sft.decay_scale_steps / step)
+
+
+# ----------------------------------------------------------------------------- data
+
+
+class SFTData(torch.utils.data.Dataset):
+    """Examples by *sample position*: position p is scene perm_e[p mod n] of epoch e = p // n, with one
+    seeded permutation per epoch, so the order depends only on (seed, position) and a resume at
+    samples_seen continues exactly where the run stopped."""
+
+    def __init__(self, scenes: Any, cfg: Config, tokenizer: Any):
+        self.scenes, self.cfg, self.tokenizer = scenes, cfg, tokenizer
+        self.num_scenes = len(scenes)
+        if self.num_scenes == 0:
+            raise ValueError("SFT needs at least one training scene")
+        self._perms: dict[int, np.ndarray] = {}
+
+    def scene_index(self, position: int) -> int:
+        epoch, i = divmod(int(position), self.num_scenes)
+        if epoch not in self._perms:
+            self._perms = {epoch: np.random.default_rng([self.cfg.sft.seed, epoch]).permutation(self.num_scenes)}
+        return int(self._perms[epoch][i])
+
+    def __len__(self) -> int:  # positions are unbounded; DataLoader only needs this for samplers we don't use
+        return self.num_scenes
+
+    def __getitem__(self, position: int):
+        scene = self.scenes[self.scene_index(position)]
+        jitter = self.cfg.sft.time_index_jitter
+        if jitter > 0:
+            scene = jittered(scene, np.random.default_rng([self.cfg.sft.seed, 1, int(position)]), jitter)
+        return make_example(scene, self.cfg, self.tokenizer)
+
+
+def jittered(scene: Scene, rng: np.random.Generator, jitter: int) -> Scene:
+    """The scene at a current time shifted by up to +-jitter steps (where the SDC is valid), route rebuilt."""
+    t0 = scene.current_time_index
+    valid = scene.tracks.valid[scene.sdc_index]
+    choices = [t for t in range(t0 - jitter, t0 + jitter + 1) if 1 <= t < scene.num_steps - 1 and valid[t]]
+    t = int(rng.choice(choices)) if choices else t0
+    return with_route(dataclasses.replace(scene.with_current_time(t), route=None)) if t != t0 else scene
+
+
+class BatchPositions(torch.utils.data.Sampler):
+    """Yields num_batches lists of consecutive sample positions, starting at `start`."""
+
+    def __init__(self, start: int, batch_size: int, num_batches: int):
+        self.start, self.batch_size, self.num_batches = start, batch_size, num_batches
+
+    def __len__(self) -> int:
+        return self.num_batches
+
+    def __iter__(self):
+        for b in range(self.num_batches):
+            first = self.start + b * self.batch_size
+            yield list(range(first, first + self.batch_size))
+
+
+class Collate:
+    """collate() to torch tensors (a class, so worker processes can pickle it)."""
+
+    def __init__(self, pad_id: int):
+        self.pad_id = pad_id
+
+    def __call__(self, examples: list) -> dict[str, torch.Tensor]:
+        return {k: torch.from_numpy(v) for k, v in collate(examples, self.pad_id).items()}
+
+
+def _worker_init(_: int) -> None:
+    torch.set_num_threads(1)  # workers make rasters; the trainer owns the cores' BLAS threads
+
+
+def make_loader(data: SFTData, start: int, batch_size: int, num_batches: int, num_workers: int):
+    return torch.utils.data.DataLoader(
+        data, batch_sampler=BatchPositions(start, batch_size, num_batches), collate_fn=Collate(data.tokenizer.pad_id),
+        num_workers=num_workers, worker_init_fn=_worker_init if num_workers else None,
+        prefetch_factor=4 if num_workers else None)
+
+
+def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+# ----------------------------------------------------------------------------- open-loop eval
+
+
+def hold_last(xy: np.ndarray, n: int) -> np.ndarray:
+    """(K, 2) parsed waypoints -> (n, 2), padded by holding the last one (the origin if K = 0)."""
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)[:n]
+    last = xy[-1] if len(xy) else np.zeros(2)
+    return np.concatenate([xy, np.repeat(last[None], n - len(xy), axis=0)])
+
+
+def _score(plans_out_hz: list[np.ndarray], scenes: list[Scene], cfg: Config) -> dict[str, np.ndarray]:
+    """ADE/FDE at 3/5/8 s of plans (N, 2) at output_hz against each scene's log at sim_hz."""
+    tr = cfg.trajectory
+    steps = int(round(tr.horizon_s * tr.sim_hz))
+    plans = np.stack([upsample(p, tr.output_hz, tr.sim_hz) for p in plans_out_hz])  # (B, T, 2)
+    logs, oks = zip(*(logged_future(s, steps) for s in scenes))
+    logs = np.stack([s.ego_frame().to_local(log) for s, log in zip(scenes, logs)])  # (B, T, 2) ego frame
+    res = ade_fde(plans, logs, np.stack(oks), hz=tr.sim_hz)
+    return {k: np.where(m.valid, m.value, np.nan) for k, m in res.items()}
+
+
+@torch.no_grad()
+def plan_greedy(policy: Policy, tokenizer: Any, cfg: Config, scenes: list[Scene]) -> tuple[list[np.ndarray], list[bool]]:
+    """Greedy plans (N, 2) at output_hz and parse success for `scenes` (one batch)."""
+    batch = to_device(Collate(tokenizer.pad_id)([make_example(s, cfg, tokenizer) for s in scenes]), policy.device)
+    out = policy.sample(batch["images"], batch["prompt_ids"], batch["prompt_mask"],
+                        max_new_tokens=cfg.model.max_output_tokens, greedy=True)
+    tokens, mask = out.tokens.cpu().numpy(), out.mask.cpu().numpy()
+    n = cfg.trajectory.num_waypoints
+    plans, ok = [], []
+    for row, keep in zip(tokens, mask):
+        ids = [int(t) for t in row[keep] if t != tokenizer.eos_id]
+        decoded = decode_plan(tokenizer.decode(ids), n)
+        plans.append(hold_last(decoded.xy, n))
+        ok.append(decoded.ok)
+    return plans, ok
+
+
+def constant_velocity_plans(scenes: list[Scene], cfg: Config) -> list[np.ndarray]:
+    """The constant-velocity baseline at output_hz (sim.policies, the evaluator's own baseline)."""
+    from sim.policies import ConstantVelocityPlanner
+    return [r.xy for r in ConstantVelocityPlanner(cfg).plan(scenes)]
+
+
+def evaluate_open_loop(policy: Policy, tokenizer: Any, cfg: Config, scenes: list[Scene],
+                       batch_size: int = 64) -> dict[str, float]:
+    """Greedy open-loop metrics on `scenes`: ADE/FDE@3/5/8 s [m], parse-failure rate, and the
+    constant-velocity baseline's ADE@8s on the same scenes (cv_ade_8s) for comparison."""
+    was_training = policy.training
+    policy.eval()
+    plans, ok = [], []
+    for i in range(0, len(scenes), batch_size):
+        p, o = plan_greedy(policy, tokenizer, cfg, scenes[i:i + batch_size])
+        plans += p
+        ok += o
+    policy.train(was_training)
+    model = _score(plans, scenes, cfg)
+    cv = _score(constant_velocity_plans(scenes, cfg), scenes, cfg)
+    out = {k: float(np.nanmean(v)) for k, v in model.items()}
+    out["parse_failure_rate"] = float(1.0 - np.mean(ok))
+    out["cv_ade_8s"] = float(np.nanmean(cv["ade_8s"]))
+    out["ade_8s_vs_cv"] = out["ade_8s"] / out["cv_ade_8s"] if out["cv_ade_8s"] > 0 else float("nan")
+    out["num_scenes"] = len(scenes)
+    return out
+
+
+# ----------------------------------------------------------------------------- training
+
+
+@dataclass
+class SFTResult:
+    """What a run did: final step, per-step losses of this process, last eval, last checkpoint."""
+
+    step: int
+    losses: list[float] = field(default_factory=list)
+    eval: dict[str, float] = field(default_factory=dict)
+    checkpoint: Path | None = None
+    wall_s: float = 0.0
+
+
+def make_optimizer(policy: torch.nn.Module, sft: SFTConfig) -> torch.optim.AdamW:
+    """AdamW with weight decay on matrices only (not on biases, norms or position tables' 1-D parts)."""
+    decay = [p for p in policy.parameters() if p.requires_grad and p.dim() >= 2]
+    other = [p for p in policy.parameters() if p.requires_grad and p.dim() < 2]
+    return torch.optim.AdamW([{"params": decay, "weight_decay": sft.weight_decay},
+                              {"params": other, "weight_decay": 0.0}], lr=sft.lr_peak, betas=(0.9, 0.95))
+
+
+def _load_eval_scenes(glob: str, cfg: Config) -> list[Scene]:
+    from sim.womd import SceneDataset
+    if cfg.sft.eval_scenes <= 0 or not glob:
+        return []
+    data = SceneDataset(glob, skip_bad=cfg.data.skip_bad_records)
+    return [data[i] for i in range(min(cfg.sft.eval_scenes, len(data)))]
+
+
+def train_sft(cfg: Config, scenes_glob: str, out_dir: str | Path, eval_glob: str | None = None,
+              resume: bool = False, max_steps: int | None = None, init: str | None = None,
+              progress: bool = True) -> SFTResult:
+    """Run (or resume) SFT, writing RUN/checkpoints/step_NNNNNNN/ and RUN/tb; returns an SFTResult."""
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm import tqdm
+
+    from sim.womd import SceneDataset
+
+    t_start = time.time()
+    out = Path(out_dir)
+    device = pick_device()
+    state: dict[str, Any] = {"step": 0, "samples_seen": 0}
+    resume_from = latest_checkpoint(out) if resume else None
+    if resume and resume_from is None:
+        raise CheckpointError(f"--resume: no checkpoint under {out / 'checkpoints'}; run without --resume to start")
+    if resume_from is not None:
+        policy, tokenizer, ckpt_cfg, saved = load_checkpoint(resume_from, device=device)
+        cfg = dataclasses.replace(ckpt_cfg, sft=cfg.sft, data=cfg.data)  # the model and inputs stay the checkpoint's
+        state = {"step": int(saved["step"]), "samples_seen": int(saved["data_position"]["samples_seen"])}
+    elif init:
+        policy, tokenizer, _, _ = load_checkpoint(init, device=device)
+    else:
+        torch.manual_seed(cfg.sft.seed)
+        tokenizer = build_tokenizer(cfg.tokenizer)
+        policy = build_policy(cfg, tokenizer, device=device)
+    sft = cfg.sft
+    optimizer = make_optimizer(policy, sft)
+    if resume_from is not None:
+        load_optimizer_state(resume_from, optimizer)
+        restore_rng(saved["rng"])
+    else:
+        torch.manual_seed(sft.seed)
+
+    last = min(sft.steps, max_steps) if max_steps is not None else sft.steps
+    data = SFTData(SceneDataset(scenes_glob, skip_bad=cfg.data.skip_bad_records), cfg, tokenizer)
+    eval_scenes = _load_eval_scenes(eval_glob if eval_glob is not None else cfg.data.eval_glob, cfg)
+    loader = make_loader(data, state["samples_seen"], sft.batch_size, max(last - state["step"], 0), sft.num_workers)
+    writer = SummaryWriter(str(out / "tb"), purge_step=state["step"] + 1 if state["step"] else None)
+    result = SFTResult(step=state["step"], checkpoint=resume_from)
+    autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda")
+    bar = tqdm(total=last, initial=state["step"], desc="sft", disable=not progress, mininterval=1.0, file=sys.stderr)
+
+    def checkpoint() -> None:
+        st = {"step": state["step"], "policy_version": state["step"], "stage": "sft",
+              "data_position": {"samples_seen": state["samples_seen"], "num_scenes": data.num_scenes,
+                                "seed": sft.seed}, "lr": lr_at(max(state["step"], 1), sft)}
+        result.checkpoint = save_checkpoint(checkpoint_dir(out, state["step"]), policy, tokenizer, cfg, st, optimizer)
+
+    evaluated_at = [-1]
+
+    def evaluate() -> None:
+        if not eval_scenes:
+            return
+        evaluated_at[0] = state["step"]
+        result.eval = evaluate_open_loop(policy, tokenizer, cfg, eval_scenes)
+        for k, v in result.eval.items():
+            writer.add_scalar(f"eval/{k}", v, state["step"])
+        bar.write(f"step {state['step']}: " + " ".join(f"{k}={result.eval[k]:.3f}" for k in
+                                                       ("ade_3s", "ade_8s", "cv_ade_8s", "parse_failure_rate")))
+
+    policy.train()
+    try:
+        for batch in loader:
+            step = state["step"] + 1
+            lr = lr_at(step, sft)
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            batch = to_device(batch, device)
+            with autocast:
+                fwd = policy(batch["images"], batch["prompt_ids"], batch["prompt_mask"], batch["target_ids"])
+                loss = sft_loss(fwd.logits, batch["target_ids"], batch["target_mask"])
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), sft.grad_clip)
+            optimizer.step()
+            state["step"], state["samples_seen"] = step, state["samples_seen"] + sft.batch_size
+            loss_value = float(loss.detach())
+            result.losses.append(loss_value)
+            writer.add_scalar("train/loss", loss_value, step)
+            writer.add_scalar("train/lr", lr, step)
+            writer.add_scalar("train/grad_norm", float(grad_norm), step)
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss_value:.3f}", lr=f"{lr:.2e}", refresh=False)
+            if sft.eval_every > 0 and step % sft.eval_every == 0 and step != last:
+                evaluate()
+            if sft.ckpt_every > 0 and step % sft.ckpt_every == 0 and step != last:
+                checkpoint()
+    except KeyboardInterrupt:  # SIGINT: keep the finished steps, then stop
+        bar.write(f"interrupted at step {state['step']}: saving a checkpoint")
+        checkpoint()
+        writer.close()
+        raise
+    finally:
+        bar.close()
+    if evaluated_at[0] != state["step"]:
+        evaluate()
+    if result.checkpoint is None or result.checkpoint.resolve() != checkpoint_dir(out, state["step"]).resolve():
+        checkpoint()
+    writer.close()
+    result.step = state["step"]
+    result.wall_s = time.time() - t_start
+    return result
+
+
+def summary(result: SFTResult) -> dict[str, Any]:
+    """The final summary printed by `python -m learner --stage sft` and written to RUN/sft_summary.json."""
+    tail = result.losses[-20:]
+    return {"step": result.step, "checkpoint": str(result.checkpoint) if result.checkpoint else None,
+            "wall_s": round(result.wall_s, 1), "final_loss": float(np.mean(tail)) if tail else None,
+            "eval": result.eval}
+
+
+def main(args: Any, cfg: Config) -> int:
+    """The SFT stage behind `python -m learner --stage sft`."""
+    result = train_sft(cfg, args.scenes or cfg.data.train_glob, args.out or "runs/sft",
+                       eval_glob=args.eval_scenes if args.eval_scenes is not None else cfg.data.eval_glob,
+                       resume=args.resume, max_steps=args.max_steps, init=args.init)
+    info = summary(result)
+    out = Path(args.out or "runs/sft")
+    (out / "sft_summary.json").write_text(json.dumps(info, indent=2))
+    ev = result.eval
+    if ev:
+        print(f"SFT done: step {result.step} in {result.wall_s:.0f} s; open-loop on {ev['num_scenes']} eval scenes: "
+              f"ADE@3/5/8s {ev['ade_3s']:.2f}/{ev['ade_5s']:.2f}/{ev['ade_8s']:.2f} m, "
+              f"FDE@8s {ev['fde_8s']:.2f} m, parse failures {100 * ev['parse_failure_rate']:.1f}%, "
+              f"constant velocity ADE@8s {ev['cv_ade_8s']:.2f} m ({100 * (1 - ev['ade_8s_vs_cv']):.0f}% lower)")
+    else:
+        print(f"SFT done: step {result.step} in {result.wall_s:.0f} s (no eval scenes)")
+    print(json.dumps(info))
+    return 0
