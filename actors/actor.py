@@ -13,32 +13,10 @@ from magnified.config import Config
 from magnified.planner import ModelPlanner
 from magnified.rewards import Reward
 from magnified.scoring import collect_rollouts
-from magnified.transport import ActorEndpoint, find_learner_runs, open_session
+from magnified.transport import ActorEndpoint, open_session, resolve_run
 from magnified.weights import policy_from_weights, unpack_weights
 
 log = logging.getLogger("actors")
-
-
-class LearnerNotFound(RuntimeError):
-    """No learner (or more than one) is alive to join."""
-
-
-def resolve_run(session, run: str, timeout_s: float) -> str:
-    """The run to join: `run` if given; else the single learner alive (refuse when several)."""
-    if run:
-        return run
-    deadline, delay = time.monotonic() + timeout_s, 0.5
-    while True:
-        runs = sorted(find_learner_runs(session))
-        if len(runs) == 1:
-            return runs[0]
-        if len(runs) > 1:
-            raise LearnerNotFound(f"several learners are alive ({', '.join(runs)}): pass --run NAME")
-        if time.monotonic() > deadline:
-            raise LearnerNotFound(f"no learner found within {timeout_s:.0f} s: start `python -m learner` first")
-        log.info("waiting for a learner to appear (retry in %.1f s)", delay)
-        time.sleep(delay)
-        delay = min(delay * 2, 5.0)
 
 
 def scene_shard(num_scenes: int, index: int, count: int) -> np.ndarray:
@@ -93,7 +71,8 @@ class Actor:
                 log.info("%s: the learner says stop", self.actor_id)
                 break
             announced = self.endpoint.latest_announced_version()
-            if announced is not None and announced > self.version:
+            # != rather than >: a learner restarted from an older checkpoint serves a lower version.
+            if announced is not None and announced != self.version:
                 self.pull()
             self.iteration()
             now = time.monotonic()

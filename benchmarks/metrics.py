@@ -37,14 +37,32 @@ def random_agents(rng: np.random.Generator, num_agents: int, num_steps: int) -> 
     return corners, rng.random((num_agents, num_steps)) < 0.9
 
 
-def corridor(num_points: int) -> np.ndarray:
-    """A winding road polygon's ring (num_points, 2) [m], counter-clockwise (road on the left of each edge)."""
-    n = num_points // 2
-    x = np.linspace(-50.0, 250.0, n)
-    centre = 6.0 * np.sin(x / 25.0)
-    right = np.stack([x, centre - 5.0], 1)  # along +x
-    left = np.stack([x[::-1], centre[::-1] + 5.0], 1)  # back along -x
-    return np.concatenate([right, left])
+def _square_ring(x0: float, y0: float, x1: float, y1: float, spacing: float, clockwise: bool) -> np.ndarray:
+    """A rectangle's ring (n, 2) sampled every ~spacing m, counter-clockwise unless `clockwise`."""
+    corners = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]])
+    if clockwise:
+        corners = corners[::-1]
+    pts = []
+    for a, b in zip(corners[:-1], corners[1:]):
+        n = max(1, int(round(np.linalg.norm(b - a) / spacing)))
+        pts.append(a + (b - a) * (np.arange(n) / n)[:, None])
+    return np.concatenate(pts)
+
+
+def city_grid(num_points: int, blocks: int = 7, pitch_m: float = 60.0, road_m: float = 14.0):
+    """A WOMD-like street grid: the drivable area is a square with `blocks` x `blocks` city blocks
+    cut out, its boundary sampled to about `num_points` road-edge points (WOMD samples 0.5 m).
+    The outer ring runs counter-clockwise and each block clockwise, so the road is on the left of
+    every edge. Returns the rings and the shapely polygon. The origin is mid-road."""
+    size = blocks * pitch_m + road_m
+    length = 4 * size + blocks * blocks * 4 * (pitch_m - road_m)
+    spacing = length / num_points
+    lo = -road_m / 2 - pitch_m * (blocks // 2)
+    outer = _square_ring(lo, lo, lo + size, lo + size, spacing, clockwise=False)
+    holes = [_square_ring(lo + road_m + i * pitch_m, lo + road_m + j * pitch_m,
+                          lo + (i + 1) * pitch_m, lo + (j + 1) * pitch_m, spacing, clockwise=True)
+             for i in range(blocks) for j in range(blocks)]
+    return [outer] + holes, shapely.Polygon(outer, holes)
 
 
 def timed(fn, repeats: int) -> tuple[float, object]:
@@ -71,9 +89,8 @@ def shapely_overlap_loop(ego: np.ndarray, agents: np.ndarray, valid: np.ndarray)
     return out
 
 
-def shapely_offroad_loop(ego: np.ndarray, ring: np.ndarray) -> np.ndarray:
+def shapely_offroad_loop(ego: np.ndarray, poly: shapely.Polygon) -> np.ndarray:
     """Off-road by containment in the drivable polygon, one prepared `covers` per corner."""
-    poly = shapely.Polygon(ring)
     shapely.prepare(poly)
     k, t = ego.shape[:2]
     out = np.zeros((k, t), bool)
@@ -83,13 +100,33 @@ def shapely_offroad_loop(ego: np.ndarray, ring: np.ndarray) -> np.ndarray:
     return out
 
 
+def shapely_strtree_offroad(ego: np.ndarray, segs: np.ndarray) -> np.ndarray:
+    """The same question our code answers (side of the nearest edge), with shapely's STRtree for
+    the nearest segments (all ties) and numpy for the side of the most perpendicular one."""
+    lines = shapely.linestrings(segs)
+    tree = shapely.STRtree(lines)
+    pts = ego.reshape(-1, 2)
+    (pi, si), dist = tree.query_nearest(shapely.points(pts), all_matches=True, return_distance=True)
+    a, d = segs[si, 0], segs[si, 1] - segs[si, 0]
+    w = pts[pi] - a
+    cross = (d[:, 0] * w[:, 1] - d[:, 1] * w[:, 0]) / np.linalg.norm(d, axis=1)
+    top = np.full(len(pts), -1.0)
+    np.maximum.at(top, pi, np.abs(cross))
+    side = np.full(len(pts), -np.inf)
+    np.maximum.at(side, pi, np.where(np.abs(cross) == top[pi], cross, -np.inf))
+    off = np.zeros(len(pts), bool)
+    off[pi] = (side[pi] < 0) & (dist > 1e-9)
+    return off.reshape(ego.shape[:-1]).any(-1)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--plans", type=int, default=64, help="plans in the batch")
     ap.add_argument("--agents", type=int, default=128, help="other agents")
     ap.add_argument("--steps", type=int, default=80, help="10 Hz steps per plan")
     ap.add_argument("--road-points", type=int, default=20_000, help="road-edge vertices")
-    ap.add_argument("--repeats", type=int, default=3, help="timed repeats of the vectorised versions (best kept)")
+    ap.add_argument("--repeats", type=int, default=20, help="timed repeats of the vectorised versions (best kept)")
+    ap.add_argument("--baseline-repeats", type=int, default=3, help="timed repeats of the shapely loops (best kept)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
@@ -98,7 +135,7 @@ def main() -> None:
     agents, valid = random_agents(rng, args.agents, args.steps)
 
     t_vec, counts = timed(lambda: overlap_counts(ego, agents, valid), args.repeats)
-    t_loop, ref = timed(lambda: shapely_overlap_loop(ego, agents, valid), 1)
+    t_loop, ref = timed(lambda: shapely_overlap_loop(ego, agents, valid), args.baseline_repeats)
     ego_flat = np.broadcast_to(ego[:, None], (args.plans,) + agents.shape).reshape(-1, 4, 2)
     agent_flat = np.broadcast_to(agents[None], (args.plans,) + agents.shape).reshape(-1, 4, 2)
     t_svec, hits = timed(lambda: shapely.relate_pattern(shapely.polygons(ego_flat), shapely.polygons(agent_flat),
@@ -113,15 +150,17 @@ def main() -> None:
     if not same:
         raise SystemExit("overlap counts differ from shapely")
 
-    ring = corridor(args.road_points)
-    segs = np.stack([ring, np.roll(ring, -1, axis=0)], 1)  # (S, 2, 2)
-    t_off, (off, _) = timed(lambda: offroad(ego, segs), args.repeats)
-    t_off_loop, off_ref = timed(lambda: shapely_offroad_loop(ego, ring), 1)
-    same_off = bool(np.array_equal(off, off_ref))
+    rings, poly = city_grid(args.road_points)
+    segs = np.concatenate([np.stack([r, np.roll(r, -1, axis=0)], 1) for r in rings])  # (S, 2, 2)
+    t_off, (off, _) = timed(lambda: offroad(ego, segs), max(1, args.repeats // 4))
+    t_off_loop, off_ref = timed(lambda: shapely_offroad_loop(ego, poly), args.baseline_repeats)
+    t_tree, off_tree = timed(lambda: shapely_strtree_offroad(ego, segs), args.baseline_repeats)
+    same_off = bool(np.array_equal(off, off_ref) and np.array_equal(off, off_tree))
     print(f"off-road: {args.plans} plans x {args.steps} steps x 4 corners vs {len(segs)} edge segments, "
           f"{int(off.sum())} off-road steps, identical to shapely: {same_off}")
     print(f"  vectorised {t_off * 1e3:.1f} ms | shapely prepared-covers loop {t_off_loop * 1e3:.0f} ms "
-          f"({t_off_loop / t_off:.1f}x)")
+          f"({t_off_loop / t_off:.2f}x) | shapely STRtree nearest edge + numpy side {t_tree * 1e3:.0f} ms "
+          f"({t_tree / t_off:.2f}x)")
     if not same_off:
         raise SystemExit("off-road flags differ from shapely")
     print(json.dumps({"name": "overlap_counts_vs_shapely_loop", "value": round(t_vec * 1e3, 3), "unit": "ms",

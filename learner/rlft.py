@@ -126,6 +126,7 @@ class RLFTWorker:
             if self.stop_requested:
                 break
             archive.write(rollouts)
+            archive.flush()  # a crash loses at most the rollouts of this step
             self.rollouts_seen += len(rollouts)
             self.actors_seen.update(r.actor_id for r in rollouts)
             lags = [self.version - r.policy_version for r in rollouts]

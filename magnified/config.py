@@ -166,6 +166,9 @@ class TransportConfig:
     user: str = _f("", "zenoh user for user/password authentication")
     password: str = _f("", "zenoh password for user/password authentication")
     credentials_file: str = _f("", "file of user:password lines a listening session accepts")
+    access_control: bool = _f(True, "with credentials_file set: only the learner serves weights, only actors put rollouts")
+    learner_user: str = _f("learner", "the one user allowed to serve weights and hold the learner token")
+    actor_users: list = _f([], "users allowed to put rollouts (empty: every credentials_file user but the learner)")
 
 
 @dataclass(frozen=True)

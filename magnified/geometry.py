@@ -7,7 +7,7 @@ OVERLAP_EPS_M = 1e-6  # [m] boxes must interpenetrate deeper than this on every 
 STOP_STEP_M = 0.05  # [m per step] slower than this the plan is "stopped" and its heading is held
 TIE_EPS_M = 1e-7  # [m] segments this close to the nearest distance are treated as tied
 _BRUTE_FORCE_PAIRS = 2_000_000  # point x segment pairs evaluated in one dense block
-_CELL_M = 8.0  # [m] side of the point cells used to prune far segments
+CELL_M = 4.0  # [m] side of the EdgeIndex grid cells
 
 
 # ----------------------------------------------------------------------------- boxes
@@ -32,35 +32,84 @@ def box_corners(x, y, heading, length, width) -> np.ndarray:
     return np.stack([cx, cy], axis=-1)  # (..., 4, 2)
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    return v / np.where(n > 0, n, 1.0)  # a degenerate edge gives a zero axis: it separates everything
+def box_frames(corners: np.ndarray) -> np.ndarray:
+    """Rectangles (..., 4, 2) in box_corners order as frames (..., 6): centre x, y [m], unit
+    length axis x, y, half length, half width [m]. A zero-area box has half extents 0."""
+    c = np.asarray(corners, np.float64)
+    f = c.reshape(-1, 8).T  # (8, N): x0 y0 x1 y1 x2 y2 x3 y3 as rows
+    x0, y0, x1, y1, x2, y2 = f[0], f[1], f[2], f[3], f[4], f[5]
+    lx, ly = x0 - x1, y0 - y1  # front-left minus rear-left
+    wx, wy = x1 - x2, y1 - y2  # rear-left minus rear-right
+    length, width = np.sqrt(lx * lx + ly * ly), np.sqrt(wx * wx + wy * wy)
+    ok = (length > 0) & (width > 0)
+    inv = np.where(ok, 1.0 / np.where(ok, length, 1.0), 0.0)
+    out = np.empty((f.shape[1], 6))
+    out[:, 0], out[:, 1] = 0.5 * (x0 + x2), 0.5 * (y0 + y2)
+    out[:, 2], out[:, 3] = lx * inv, ly * inv
+    out[:, 4], out[:, 5] = 0.5 * length * ok, 0.5 * width * ok
+    return out.reshape(c.shape[:-2] + (6,))
+
+
+def frames_overlap(fa: np.ndarray, fb: np.ndarray, eps: float = OVERLAP_EPS_M) -> np.ndarray:
+    """boxes_overlap on box_frames (..., 6) that broadcast: (...) bool."""
+    ax, ay, aux, auy, al, aw = (fa[..., i] for i in range(6))
+    bx, by, bux, buy, bl, bw = (fb[..., i] for i in range(6))
+    dx, dy = bx - ax, by - ay
+    c = np.abs(aux * bux + auy * buy)  # |cos| of the angle between the boxes
+    s = np.abs(aux * buy - auy * bux)  # |sin|
+    # Overlap depth on each of the four axes (each box's length and width direction) must exceed eps.
+    ok = al + bl * c + bw * s - np.abs(dx * aux + dy * auy) > eps
+    ok &= aw + bl * s + bw * c - np.abs(aux * dy - auy * dx) > eps
+    ok &= bl + al * c + aw * s - np.abs(dx * bux + dy * buy) > eps
+    ok &= bw + al * s + aw * c - np.abs(bux * dy - buy * dx) > eps
+    return ok & (al > 0) & (bl > 0)
 
 
 def boxes_overlap(corners_a: np.ndarray, corners_b: np.ndarray, eps: float = OVERLAP_EPS_M) -> np.ndarray:
-    """Whether rectangles a and b interpenetrate: (...) bool, from (..., 4, 2) corners that broadcast.
+    """Whether rectangles a and b interpenetrate: (...) bool, from (..., 4, 2) corners that broadcast
+    (box_corners order: front-left, rear-left, rear-right, front-right).
 
     Separating-axis test on the two edge directions of each rectangle. Boxes that only
     touch (overlap depth <= eps on some axis) do not overlap; a zero-area box overlaps nothing.
     """
-    a = np.asarray(corners_a, np.float64)
-    b = np.asarray(corners_b, np.float64)
-    a, b = np.broadcast_arrays(a, b)
-    axes = np.stack([a[..., 1, :] - a[..., 0, :], a[..., 2, :] - a[..., 1, :],
-                     b[..., 1, :] - b[..., 0, :], b[..., 2, :] - b[..., 1, :]], axis=-2)  # (..., 4, 2)
-    axes = _unit(axes)
-    valid_axis = np.any(axes != 0, axis=-1)  # (..., 4)
-    pa = np.einsum("...kd,...cd->...kc", axes, a)  # (..., 4 axes, 4 corners)
-    pb = np.einsum("...kd,...cd->...kc", axes, b)  # (..., 4 axes, 4 corners)
-    depth = np.minimum(pa.max(-1) - pb.min(-1), pb.max(-1) - pa.min(-1))  # (..., 4)
-    return np.all((depth > eps) & valid_axis, axis=-1)
+    return frames_overlap(box_frames(corners_a), box_frames(corners_b), eps)
 
 
 def box_circles(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Bounding circles of (..., 4, 2) boxes: centres (..., 2) and radii (...) [m]."""
-    centre = corners.mean(axis=-2)  # (..., 2)
-    radius = np.linalg.norm(corners - centre[..., None, :], axis=-1).max(-1)  # (...)
-    return centre, radius
+    """Bounding circles of (..., 4, 2) rectangles: centres (..., 2) and radii (...) [m]."""
+    c = np.asarray(corners, np.float64)
+    centre = 0.5 * (c[..., 0, :] + c[..., 2, :])  # (..., 2) diagonal midpoint
+    diag = c[..., 0, :] - c[..., 2, :]
+    return centre, 0.5 * np.hypot(diag[..., 0], diag[..., 1])
+
+
+def circle_pairs(ca: np.ndarray, ra: np.ndarray, ga: np.ndarray, cb: np.ndarray, rb: np.ndarray,
+                 gb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """All pairs (i, j) of circles a (N,) and b (M,) in the same group (ga[i] == gb[j], ints) that
+    intersect: centres (.., 2) [m] closer than ra + rb. A sweep along x: b is sorted by group and
+    centre x, and each a scans only the b's whose centres lie within ra + max(rb) of its own in x."""
+    if len(ca) == 0 or len(cb) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    reach = float(rb.max())
+    ax, ay = np.ascontiguousarray(ca[:, 0]), np.ascontiguousarray(ca[:, 1])
+    bx, by = np.ascontiguousarray(cb[:, 0]), np.ascontiguousarray(cb[:, 1])
+    x0 = min(float(bx.min()), float(ax.min() - ra.max())) - reach - 1.0
+    span = max(float(bx.max()), float(ax.max() + ra.max())) - x0 + reach + 1.0
+    key = gb * span + (bx - x0)  # (M,) groups laid end to end along one axis
+    order = np.argsort(key)
+    key, bx, by, rbs = key[order], bx[order], by[order], rb[order]  # sorted
+    base = ga * span + (ax - x0)
+    q_lo, q_hi = base - (ra + reach), base + (ra + reach)  # (N,) each
+    q_order = np.argsort(q_lo)  # sorted queries make searchsorted several times faster
+    lo, hi = np.empty(len(ca), np.int64), np.empty(len(ca), np.int64)
+    lo[q_order] = np.searchsorted(key, q_lo[q_order], "left")
+    hi[q_order] = np.searchsorted(key, q_hi[q_order], "right")
+    counts = hi - lo
+    ia = np.repeat(np.arange(len(ca)), counts)  # (n,) candidate pairs
+    pos = np.repeat(lo - (np.cumsum(counts) - counts), counts) + np.arange(len(ia))  # (n,) into sorted b
+    dx, dy, rr = ax[ia] - bx[pos], ay[ia] - by[pos], ra[ia] + rbs[pos]
+    near = np.flatnonzero(dx * dx + dy * dy < rr * rr)
+    return ia[near], order[pos[near]]
 
 
 # ----------------------------------------------------------------------------- headings
@@ -98,61 +147,164 @@ def plan_headings(xy: np.ndarray, initial_heading, origin_xy=None, stop_step_m: 
 # ----------------------------------------------------------------------------- signed distance
 
 
+def _segment_parts(segments: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Per-segment start x, y, direction x, y, safe squared length and length, each (S,)."""
+    ax, ay = segments[:, 0, 0].copy(), segments[:, 0, 1].copy()
+    dx, dy = segments[:, 1, 0] - ax, segments[:, 1, 1] - ay
+    len2 = dx * dx + dy * dy
+    safe = np.where(len2 > 0, len2, 1.0)  # a zero-length segment acts as a point
+    return ax, ay, dx, dy, safe, np.sqrt(safe)
+
+
+def _pair_terms(px, py, ax, ay, dx, dy, safe, norm) -> tuple[np.ndarray, np.ndarray]:
+    """Distance from points to segments and the signed offset across each segment's line
+    (positive on its LEFT), elementwise on broadcasting arrays: one formula for every path."""
+    wx, wy = px - ax, py - ay
+    u = np.clip((wx * dx + wy * dy) / safe, 0.0, 1.0)
+    rx, ry = wx - u * dx, wy - u * dy
+    return np.sqrt(rx * rx + ry * ry), (dx * wy - dy * wx) / norm
+
+
+def _group_reduce(ufunc: np.ufunc, values: np.ndarray, counts: np.ndarray, empty: float) -> np.ndarray:
+    """ufunc over consecutive groups of `values` with sizes `counts` (n,); `empty` for empty groups."""
+    out = np.full(len(counts), empty)
+    has = counts > 0
+    if has.any():
+        out[has] = ufunc.reduceat(values, (np.cumsum(counts) - counts)[has])
+    return out
+
+
+def _resolve(dist: np.ndarray, cross: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest distance and the side of the nearest segment per point, from point-major pair arrays."""
+    owner = np.repeat(np.arange(len(counts)), counts)
+    best = _group_reduce(np.minimum, dist, counts, np.inf)
+    # Among segments tied for nearest (e.g. both sides of a shared vertex) the one the point lies
+    # farthest from across its line decides the sign: the angle-weighted pseudo-normal test.
+    score = np.where(dist <= best[owner] + TIE_EPS_M, np.abs(cross), -1.0)
+    top = _group_reduce(np.maximum, score, counts, -1.0)
+    side = _group_reduce(np.maximum, np.where(score == top[owner], cross, -np.inf), counts, -np.inf)
+    return best, side
+
+
 def _nearest_signed(points: np.ndarray, segments: np.ndarray) -> np.ndarray:
     """Dense core: (P, 2) points vs (S, 2, 2) segments -> (P,) signed distance."""
-    a = segments[None, :, 0, :]  # (1, S, 2)
-    d = segments[None, :, 1, :] - a  # (1, S, 2)
-    w = points[:, None, :] - a  # (P, S, 2)
-    len2 = (d * d).sum(-1)  # (1, S)
-    u = np.clip((w * d).sum(-1) / np.where(len2 > 0, len2, 1.0), 0.0, 1.0)  # (P, S)
-    r = w - u[..., None] * d  # (P, S, 2)
-    dist = np.sqrt((r * r).sum(-1))  # (P, S)
-    # Signed offset from the segment's line, positive on its LEFT (the road side).
-    cross = (d[..., 0] * w[..., 1] - d[..., 1] * w[..., 0]) / np.sqrt(np.where(len2 > 0, len2, 1.0))  # (P, S)
+    parts = [v[None, :] for v in _segment_parts(segments)]  # each (1, S)
+    dist, cross = _pair_terms(points[:, 0:1], points[:, 1:2], *parts)  # (P, S)
     best = dist.min(axis=1)  # (P,)
-    tied = dist <= best[:, None] + TIE_EPS_M  # (P, S)
-    # Among tied segments (e.g. both sides of a shared vertex) the one the point lies farthest from,
-    # measured across its line, decides the sign: equal to the angle-weighted pseudo-normal test.
-    pick = np.where(tied, np.abs(cross), -1.0).argmax(axis=1)  # (P,)
-    side = cross[np.arange(len(points)), pick]
+    score = np.where(dist <= best[:, None] + TIE_EPS_M, np.abs(cross), -1.0)  # (P, S)
+    top = score.max(axis=1, keepdims=True)
+    side = np.where(score == top, cross, -np.inf).max(axis=1)  # (P,)
     return np.where(side > 0, -best, best)
 
 
-def _segment_boxes(segments: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    return segments.min(axis=1), segments.max(axis=1)  # (S, 2), (S, 2)
+_LEVELS = (1, 2, 4, 8)  # half-widths [cells] of the search blocks tried before falling back to all segments
 
 
-def signed_distance_to_edges(points: np.ndarray, segments: np.ndarray) -> np.ndarray:
+class EdgeIndex:
+    """Road-edge segments (S, 2, 2) [m] bucketed in a uniform grid of `cell_m` [m] cells.
+
+    `signed_distance(points)` finds each point's nearest segments in growing blocks of cells
+    around it and gives exactly the answer of comparing against every segment.
+    """
+
+    def __init__(self, segments: np.ndarray, cell_m: float = CELL_M) -> None:
+        segs = np.asarray(segments, np.float64).reshape(-1, 2, 2)
+        if segs.shape[0] == 0:
+            raise ValueError("signed_distance_to_edges: no road-edge segments")
+        self.segments, self.cell_m = segs, float(cell_m)
+        self._parts = _segment_parts(segs)
+        # Cut segments into pieces no longer than a cell, so each piece's box spans at most 2 x 2 cells;
+        # every cell a piece's box touches lists the whole segment.
+        d = segs[:, 1] - segs[:, 0]  # (S, 2)
+        pieces = np.maximum(1, np.ceil(np.linalg.norm(d, axis=1) / self.cell_m)).astype(np.int64)  # (S,)
+        seg_id = np.repeat(np.arange(len(segs)), pieces)
+        k = np.arange(len(seg_id)) - np.repeat(np.cumsum(pieces) - pieces, pieces)
+        f0, f1 = k / pieces[seg_id], (k + 1) / pieces[seg_id]
+        p0 = segs[seg_id, 0] + f0[:, None] * d[seg_id]  # (N, 2)
+        p1 = segs[seg_id, 0] + f1[:, None] * d[seg_id]  # (N, 2)
+        lo = self._cells(np.minimum(p0, p1))
+        hi = self._cells(np.maximum(p0, p1))
+        keys, ids = [], []
+        for ox in (0, 1):
+            for oy in (0, 1):
+                ok = (lo[:, 0] + ox <= hi[:, 0]) & (lo[:, 1] + oy <= hi[:, 1])
+                keys.append(self._key(lo[ok, 0] + ox, lo[ok, 1] + oy))
+                ids.append(seg_id[ok])
+        key, sid = np.concatenate(keys), np.concatenate(ids)
+        order = np.lexsort((sid, key))  # by cell, then segment
+        key, sid = key[order], sid[order]
+        first = np.concatenate([[True], (key[1:] != key[:-1]) | (sid[1:] != sid[:-1])])  # drop repeats
+        key, self._seg = key[first], sid[first]
+        self._keys, self._starts, self._counts = np.unique(key, return_index=True, return_counts=True)
+
+    def _cells(self, xy: np.ndarray) -> np.ndarray:
+        return np.clip(np.floor(xy / self.cell_m), -(2**30), 2**30).astype(np.int64)
+
+    @staticmethod
+    def _key(cx: np.ndarray, cy: np.ndarray) -> np.ndarray:
+        return cx * (2**31) + cy
+
+    def _candidates(self, cells: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+        """Per-point segment counts (n,) and the flat segment ids, point-major, of each point's block."""
+        off = np.arange(-m, m + 1)
+        qx = (cells[:, 0:1, None] + off[None, :, None]).repeat(len(off), 2).reshape(len(cells), -1)  # (n, B)
+        qy = (cells[:, 1:2, None] + off[None, None, :]).repeat(len(off), 1).reshape(len(cells), -1)  # (n, B)
+        q = self._key(qx, qy)
+        idx = np.minimum(np.searchsorted(self._keys, q), len(self._keys) - 1)
+        found = self._keys[idx] == q
+        counts = np.where(found, self._counts[idx], 0).reshape(-1)  # (n * B,)
+        starts = np.where(found, self._starts[idx], 0).reshape(-1)
+        total = int(counts.sum())
+        pos = np.repeat(starts - (np.cumsum(counts) - counts), counts) + np.arange(total)
+        return counts.reshape(len(cells), -1).sum(1), self._seg[pos]
+
+    def signed_distance(self, points: np.ndarray) -> np.ndarray:
+        """Signed distance (...) [m] of points (..., 2); see signed_distance_to_edges."""
+        pts = np.asarray(points, np.float64)
+        flat = pts.reshape(-1, 2)  # (P, 2)
+        out = np.full(len(flat), np.nan)  # a non-finite point has no distance
+        todo = np.flatnonzero(np.isfinite(flat).all(axis=1))
+        cells = self._cells(np.where(np.isfinite(flat), flat, 0.0))
+        # Distance from each point to the edges of its own cell; a block m cells wide around it
+        # reaches at least m cells plus this much in every direction.
+        rel = flat - cells * self.cell_m
+        inner = np.minimum(rel.min(axis=1), (self.cell_m - rel).min(axis=1))  # (P,)
+        for m in _LEVELS:
+            if not len(todo):
+                break
+            still = []
+            for chunk in np.array_split(todo, max(1, len(todo) * (2 * m + 1) ** 2 * 8 // _BRUTE_FORCE_PAIRS)):
+                per_point, seg = self._candidates(cells[chunk], m)
+                px = np.repeat(flat[chunk, 0], per_point)  # (n,)
+                py = np.repeat(flat[chunk, 1], per_point)  # (n,)
+                dist, cross = _pair_terms(px, py, *(v[seg] for v in self._parts))  # (n,)
+                best, side = _resolve(dist, cross, per_point)
+                # Every segment outside the block is farther than this: nearer answers are final.
+                done = best + TIE_EPS_M < m * self.cell_m + inner[chunk]
+                out[chunk[done]] = np.where(side[done] > 0, -best[done], best[done])
+                still.append(chunk[~done])
+            todo = np.concatenate(still)
+        step = max(1, _BRUTE_FORCE_PAIRS // len(self.segments))
+        for s in range(0, len(todo), step):
+            out[todo[s:s + step]] = _nearest_signed(flat[todo[s:s + step]], self.segments)
+        return out.reshape(pts.shape[:-1])
+
+
+def signed_distance_to_edges(points: np.ndarray, segments: np.ndarray | EdgeIndex) -> np.ndarray:
     """Signed distance (...) [m] from points (..., 2) to the nearest of (S, 2, 2) road-edge segments.
 
     Distance is to the segments themselves, not only their vertices. It is positive when the
     point lies on the RIGHT of the nearest segment's direction: WOMD road edges keep the road
-    on their left, so positive means off-road. Raises ValueError when there are no segments.
+    on their left, so positive means off-road. Pass an EdgeIndex to reuse one across calls.
+    A non-finite point gets NaN. Raises ValueError when there are no segments.
     """
+    if isinstance(segments, EdgeIndex):
+        return segments.signed_distance(points)
     pts = np.asarray(points, np.float64)
     segs = np.asarray(segments, np.float64).reshape(-1, 2, 2)
     if segs.shape[0] == 0:
         raise ValueError("signed_distance_to_edges: no road-edge segments")
-    shape = pts.shape[:-1]
-    flat = pts.reshape(-1, 2)  # (P, 2)
-    out = np.empty(len(flat))
+    flat = pts.reshape(-1, 2)
     if len(flat) * len(segs) <= _BRUTE_FORCE_PAIRS:
-        out[:] = _nearest_signed(flat, segs) if len(flat) else out
-        return out.reshape(shape)
-    seg_lo, seg_hi = _segment_boxes(segs)
-    cell = np.floor(flat / _CELL_M).astype(np.int64)  # (P, 2)
-    _, inverse = np.unique(cell, axis=0, return_inverse=True)
-    order = np.argsort(inverse.reshape(-1), kind="stable")
-    bounds = np.flatnonzero(np.diff(inverse.reshape(-1)[order])) + 1
-    for group in np.split(order, bounds):
-        gp = flat[group]  # (G, 2)
-        lo, hi = gp.min(0), gp.max(0)
-        centre = 0.5 * (lo + hi)
-        # The distance field is 1-Lipschitz, so no point of this cell is farther than this from an edge.
-        upper = abs(_nearest_signed(centre[None], segs)[0]) + 0.5 * float(np.linalg.norm(hi - lo))
-        gap = np.maximum(np.maximum(seg_lo - hi, lo - seg_hi), 0.0)  # (S, 2) box-to-box gap
-        near = np.flatnonzero(np.hypot(gap[:, 0], gap[:, 1]) <= upper + 2 * TIE_EPS_M)
-        for start in range(0, len(gp), max(1, _BRUTE_FORCE_PAIRS // max(len(near), 1))):
-            stop = start + max(1, _BRUTE_FORCE_PAIRS // max(len(near), 1))
-            out[group[start:stop]] = _nearest_signed(gp[start:stop], segs[near])
-    return out.reshape(shape)
+        return (_nearest_signed(flat, segs) if len(flat) else np.zeros(0)).reshape(pts.shape[:-1])
+    return EdgeIndex(segs).signed_distance(pts)

@@ -59,15 +59,23 @@ def fill_invalid(xy: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return np.stack([np.interp(k, k[valid], xy[valid, 0]), np.interp(k, k[valid], xy[valid, 1])], axis=-1)
 
 
-def make_example(scene: Scene, cfg: Config, tokenizer: Tokenizer) -> Example:
-    """The model's inputs and SFT target for `scene` at scene.current_time_index."""
+def make_example(scene: Scene, cfg: Config, tokenizer: Tokenizer, with_target: bool = True) -> Example:
+    """The model's inputs and SFT target for `scene` at scene.current_time_index.
+
+    with_target=False (planning a live scene, which has no logged future) leaves the target empty:
+    target_xy (0, 2), target_valid (0,), target_text "", target_ids (0,).
+    """
     raster = render(scene, cfg.raster)  # (H, W, 3)
     prompt = build_prompt(scene, cfg.prompt)
     ids = np.asarray(tokenizer.encode(prompt).ids, np.int64)  # (P',)
     max_prompt = cfg.model.max_prompt_tokens
-    target_xy, target_valid = future_waypoints(scene, cfg.trajectory)  # (N, 2), (N,)
-    target_text = encode_plan(fill_invalid(target_xy, target_valid))
-    target_ids = np.asarray(tokenizer.encode(target_text).ids + [tokenizer.eos_id], np.int64)  # (L,)
+    if with_target:
+        target_xy, target_valid = future_waypoints(scene, cfg.trajectory)  # (N, 2), (N,)
+        target_text = encode_plan(fill_invalid(target_xy, target_valid))
+        target_ids = np.asarray(tokenizer.encode(target_text).ids + [tokenizer.eos_id], np.int64)  # (L,)
+    else:
+        target_xy, target_valid, target_text = np.zeros((0, 2)), np.zeros(0, bool), ""
+        target_ids = np.zeros(0, np.int64)
     return Example(
         scenario_id=scene.scenario_id, time_index=int(scene.current_time_index), raster=raster, prompt=prompt,
         prompt_ids=ids[:max_prompt], prompt_truncated=len(ids) > max_prompt,

@@ -6,7 +6,8 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-from magnified.geometry import box_circles, box_corners, boxes_overlap, plan_headings, signed_distance_to_edges
+from magnified.geometry import (box_corners, box_frames, circle_pairs, frames_overlap, plan_headings,
+                                signed_distance_to_edges)
 from magnified.scene import FeatureKind, Scene, wrap_angle
 
 METRIC_KEYS = (
@@ -47,22 +48,35 @@ def overlap_counts(ego_corners: np.ndarray, agent_corners: np.ndarray, agent_val
     agents = np.asarray(agent_corners, np.float64)
     valid = np.asarray(agent_valid, bool)
     b, t = ego.shape[:2]
-    if agents.ndim == 4:
+    shared = agents.ndim == 4
+    if shared:
         agents, valid = agents[None], valid[None]
     counts = np.zeros((b, t), np.int32)
-    if agents.shape[1] == 0 or b == 0:
+    flat_valid = np.flatnonzero(valid)  # valid agent boxes only
+    if len(flat_valid) == 0 or b == 0:
         return counts
-    ec, er = box_circles(ego)  # (B, T, 2), (B, T)
-    ac, ar = box_circles(agents)  # (B|1, A, T, 2), (B|1, A, T)
-    # Bounding circles prune almost every pair before the exact separating-axis test.
-    gap2 = ((ec[:, None] - ac) ** 2).sum(-1)  # (B, A, T)
-    near = valid & (gap2 < (er[:, None] + ar) ** 2)  # (B, A, T)
-    bi, ai, ti = np.nonzero(near)
-    bsrc = bi if agents.shape[0] > 1 else np.zeros_like(bi)
-    for s in range(0, len(bi), _PAIR_CHUNK):
-        sl = slice(s, s + _PAIR_CHUNK)
-        hit = boxes_overlap(ego[bi[sl], ti[sl]], agents[bsrc[sl], ai[sl], ti[sl]])  # (n,)
-        np.add.at(counts, (bi[sl][hit], ti[sl][hit]), 1)
+    gi, ti = flat_valid // (valid.shape[1] * t), flat_valid % t  # batch row and time step of each
+    ego_boxes = ego.reshape(-1, 4, 2)  # (B*T, 4, 2)
+    agent_boxes = agents.reshape(-1, 4, 2)[flat_valid]  # (V, 4, 2)
+    ef, af = box_frames(ego_boxes), box_frames(agent_boxes)  # (B*T, 6), (V, 6)
+    # A non-finite box overlaps nothing; keep the finite ones (all of them, normally).
+    ke = np.flatnonzero(np.isfinite(ef @ np.ones(6)))
+    ka = np.flatnonzero(np.isfinite(af @ np.ones(6)))
+    fe = ef if len(ke) == len(ef) else ef[ke]
+    fa = af if len(ka) == len(af) else af[ka]
+    eb, et = np.divmod(ke, t)
+    group_e = et if shared else eb * t + et
+    group_a = ti[ka] if shared else gi[ka] * t + ti[ka]
+    # Group = time step (agents shared by the batch) or (plan, time step); bounding circles prune pairs.
+    re = np.sqrt(fe[:, 4] ** 2 + fe[:, 5] ** 2)  # bounding-circle radii
+    ra = np.sqrt(fa[:, 4] ** 2 + fa[:, 5] ** 2)
+    ie, ia = circle_pairs(fe[:, :2], re, group_e, fa[:, :2], ra, group_a)
+    ie, ia = ke[ie], ka[ia]
+    flat = counts.reshape(-1)
+    for s in range(0, len(ie), _PAIR_CHUNK):
+        pe, pa = ie[s:s + _PAIR_CHUNK], ia[s:s + _PAIR_CHUNK]
+        hit = frames_overlap(ef[pe], af[pa])  # (n,)
+        flat += np.bincount(pe[hit], minlength=b * t).astype(np.int32)
     return counts
 
 
@@ -174,40 +188,57 @@ def route_progress(plan: np.ndarray, route_xy: np.ndarray, route_valid: np.ndarr
 
 
 def kinematic_flags(plan: np.ndarray, dt: float = 0.1, initial_speed=None, initial_heading=0.0,
-                    origin_xy=None) -> Masked:
+                    origin_xy=None, plan_valid: np.ndarray | None = None, window_steps: int = 1) -> Masked:
     """Per-step Waymax-style infeasibility (B, T) bool: |accel| > 10.4 m/s^2 or |curvature| > 0.3 1/m.
 
     Speeds are finite differences of the plan (from `origin_xy`, default 0) over dt [s];
-    step 1's acceleration needs `initial_speed` (B,) [m/s] and is invalid without it.
+    step 1's acceleration needs `initial_speed` (B,) [m/s] and is not judged without it.
     Curvature is the heading change over the distance travelled, judged only where the plan
-    moves at least 0.05 m in the step. Headings come from `plan_headings`.
+    moves faster than 0.5 m/s. Headings come from `plan_headings`.
+
+    `window_steps` w > 1 judges the plan at every w-th step (dt * w apart) and flags all w
+    steps of a bad window: use the written rate for plans upsampled linearly from it (e.g. 5 for
+    2 Hz plans at 10 Hz), whose accelerations are otherwise concentrated into single steps.
+    Steps where `plan_valid` (B, T) is False, or follow an invalid step, are never flagged.
     """
     plan = np.asarray(plan, np.float64)
     b, t = plan.shape[:2]
+    w = int(window_steps)
+    pv = np.ones((b, t), bool) if plan_valid is None else np.asarray(plan_valid, bool)
     o = np.zeros((b, 2)) if origin_xy is None else np.broadcast_to(np.asarray(origin_xy, np.float64), (b, 2))
-    p = np.concatenate([o[:, None], plan], axis=1)  # (B, T+1, 2)
-    step = np.linalg.norm(np.diff(p, axis=1), axis=-1)  # (B, T) [m]
-    speed = step / dt  # (B, T) [m/s]
+    n = t // w
+    knots = plan[:, w - 1:n * w:w]  # (B, n, 2) the judged steps
+    ok = pv[:, :n * w].reshape(b, n, w).all(-1)  # (B, n) the whole window is valid
+    ok = ok & np.concatenate([np.ones((b, 1), bool), ok[:, :-1]], axis=1)
+    h = dt * w  # [s] between judged steps
+    p = np.concatenate([o[:, None], knots], axis=1)  # (B, n+1, 2)
+    step = np.linalg.norm(np.diff(p, axis=1), axis=-1)  # (B, n) [m]
+    speed = step / h  # (B, n) [m/s]
+    h0 = np.broadcast_to(np.asarray(initial_heading, np.float64), (b,))
     if initial_speed is None:
         prev = np.concatenate([speed[:, :1], speed[:, :-1]], axis=1)
-        accel_ok = np.arange(t)[None] >= 1
+        accel_ok = np.arange(n)[None] >= 1
     else:
         prev = np.concatenate([np.broadcast_to(np.asarray(initial_speed, np.float64), (b,))[:, None], speed[:, :-1]], 1)
-        accel_ok = np.ones((1, t), bool)
-    accel = (speed - prev) / dt  # (B, T)
-    heading = plan_headings(plan, initial_heading, origin_xy=o)  # (B, T)
-    h_prev = np.concatenate([np.broadcast_to(np.asarray(initial_heading, np.float64), (b,))[:, None], heading[:, :-1]], 1)
-    moving = step >= MIN_STEP_M
-    curvature = np.abs(wrap_angle(heading - h_prev)) / np.maximum(step, MIN_STEP_M)  # (B, T)
-    bad = (accel_ok & (np.abs(accel) > MAX_ACCEL)) | (moving & (curvature > MAX_CURVATURE))
-    return Masked(bad, np.ones((b, t), bool))
+        accel_ok = np.ones((1, n), bool)
+    accel = (speed - prev) / h  # (B, n) [m/s^2]
+    heading = plan_headings(knots, h0, origin_xy=o, stop_step_m=MIN_STEP_M * w)  # (B, n)
+    h_prev = np.concatenate([h0[:, None], heading[:, :-1]], axis=1)
+    moving = step >= MIN_STEP_M * w
+    curvature = np.abs(wrap_angle(heading - h_prev)) / np.maximum(step, MIN_STEP_M * w)  # (B, n) [1/m]
+    bad = ok & ((accel_ok & (np.abs(accel) > MAX_ACCEL)) | (moving & (curvature > MAX_CURVATURE)))
+    flags = np.zeros((b, t), bool)
+    flags[:, :n * w] = np.repeat(bad, w, axis=1)
+    return Masked(flags, pv.copy())
 
 
 def kinematic_infeasibility(plan: np.ndarray, dt: float = 0.1, initial_speed=None, initial_heading=0.0,
-                            origin_xy=None) -> Masked:
-    """Whether any step of each plan (B, T, 2) is kinematically infeasible: (B,) bool, valid for T >= 2."""
-    flags, _ = kinematic_flags(plan, dt, initial_speed, initial_heading, origin_xy)
-    return Masked(flags.any(axis=1), np.full(flags.shape[0], flags.shape[1] >= 2))
+                            origin_xy=None, plan_valid: np.ndarray | None = None, window_steps: int = 1) -> Masked:
+    """Whether any step of each plan (B, T, 2) is kinematically infeasible (see kinematic_flags):
+    (B,) bool, valid where the plan has at least two judged valid steps."""
+    flags, ok = kinematic_flags(plan, dt, initial_speed, initial_heading, origin_xy, plan_valid, window_steps)
+    judged = ok[:, :(ok.shape[1] // window_steps) * window_steps].sum(axis=1) // window_steps
+    return Masked(flags.any(axis=1), judged >= 2)
 
 
 # ----------------------------------------------------------------------------- scoring plans
@@ -275,7 +306,14 @@ def score_plans(scene: Scene, plans_10hz: np.ndarray, ego_length: float | None =
     tr = scene.tracks
     length = float(tr.length[sdc, t0]) if ego_length is None else ego_length
     width = float(tr.width[sdc, t0]) if ego_width is None else ego_width
-    heading = plan_headings(plans, float(tr.heading[sdc, t0]), origin_xy=(tr.x[sdc, t0], tr.y[sdc, t0]))  # (K, T)
+    origin = np.array([tr.x[sdc, t0], tr.y[sdc, t0]])
+    held = plans
+    if plan_valid is not None:
+        # Invalid steps hold the last valid point, so they cannot bend the tangent of a valid one.
+        pv = np.asarray(plan_valid, bool)
+        last = np.maximum.accumulate(np.where(pv, np.arange(plans.shape[1]), -1), axis=1)  # (K, T)
+        held = np.where((last >= 0)[..., None], np.take_along_axis(plans, np.maximum(last, 0)[..., None], 1), origin)
+    heading = plan_headings(held, float(tr.heading[sdc, t0]), origin_xy=origin)  # (K, T)
     corners, valid = scene_agents(scene, plans.shape[1])
     return score_plans_against(plans, heading, (length, width), corners, valid,
                                scene.roadgraph.segments(FeatureKind.ROAD_EDGE), plan_valid)
@@ -316,8 +354,10 @@ def metric_record(displacement: Mapping[str, Masked], costs: PlanCosts, row: int
 
 
 def scene_metrics(scene: Scene, plan_10hz: np.ndarray, plan_valid: np.ndarray | None = None, parse_failed: bool = False,
-                  ego_length: float | None = None, ego_width: float | None = None, hz: float = 10.0) -> dict:
-    """Open-loop metric record (see metric_record) of one plan (T, 2) at 10 Hz in the scene's frame."""
+                  ego_length: float | None = None, ego_width: float | None = None, hz: float = 10.0,
+                  kinematic_window_steps: int = 1) -> dict:
+    """Open-loop metric record (see metric_record) of one plan (T, 2) at 10 Hz in the scene's frame.
+    For plans written at a lower rate and upsampled, pass kinematic_window_steps = hz / written rate."""
     plan = np.asarray(plan_10hz, np.float64)[None]  # (1, T, 2)
     t = plan.shape[1]
     pv = None if plan_valid is None else np.asarray(plan_valid, bool)[None]
@@ -331,7 +371,8 @@ def scene_metrics(scene: Scene, plan_10hz: np.ndarray, plan_valid: np.ndarray | 
         progress = Masked(np.zeros(1), np.zeros(1, bool))
     tr = scene.tracks
     infeasible = kinematic_infeasibility(plan, 1.0 / hz, initial_speed=float(tr.speed[sdc, t0]),
-                                         initial_heading=float(tr.heading[sdc, t0]), origin_xy=origin)
+                                         initial_heading=float(tr.heading[sdc, t0]), origin_xy=origin,
+                                         plan_valid=pv, window_steps=kinematic_window_steps)
     return metric_record(ade_fde(plan, log[None], log_ok[None], hz, pv), costs, 0, progress, infeasible, parse_failed)
 
 

@@ -28,9 +28,15 @@ TURN_THRESHOLD_RAD = np.deg2rad(30.0)  # [rad] logged heading change beyond whic
 
 @dataclass(frozen=True)
 class PromptStyle:
-    """How a prompt writes its numbers: `decimals` after the point (the structure is fixed)."""
+    """How thick a prompt's content is; the sentence structure and keywords are always the paper's.
+
+    decimals          digits after the point of every number
+    kinematic_points  how many of the newest past points state velocity and acceleration
+                      (None: all of them, like the positions)
+    """
 
     decimals: int
+    kinematic_points: int | None = None
 
 
 PROMPT_STYLES: dict[str, PromptStyle] = {}
@@ -43,8 +49,9 @@ def register_prompt_style(name: str, style: PromptStyle) -> None:
     PROMPT_STYLES[name] = style
 
 
-register_prompt_style("paper", PromptStyle(decimals=2))  # the paper: 2 decimals everywhere
-register_prompt_style("compact", PromptStyle(decimals=1))  # CPU default: 1 decimal, counts from the config
+register_prompt_style("paper", PromptStyle(decimals=2))  # the paper: 2 decimals, full lists
+# CPU default: 1 decimal, and velocity / acceleration only now (the past positions imply the rest).
+register_prompt_style("compact", PromptStyle(decimals=1, kinematic_points=1))
 
 
 def _points_text(xy: np.ndarray, valid: np.ndarray, decimals: int) -> str:
@@ -127,12 +134,14 @@ def prompt_content(scene: Scene, cfg: PromptConfig) -> PromptContent:
 def format_prompt(content: PromptContent, style: PromptStyle, use_route: bool) -> str:
     """The paper's prompt sentence filled with `content`."""
     d = style.decimals
+    k = len(content.past_velocity) if style.kinematic_points is None else style.kinematic_points
+    keep = np.arange(len(content.past_velocity)) >= len(content.past_velocity) - k  # (P,) the newest k
     behavior = ROUTE_LEAD + _points_text(content.route_xy, content.route_valid, d) if use_route else content.command
     return "".join((
         INTRO, behavior,
         PAST_POSITION_LEAD, _points_text(content.past_xy, content.past_valid, d),
-        PAST_VELOCITY_LEAD, _points_text(content.past_velocity, content.past_velocity_valid, d),
-        PAST_ACCELERATION_LEAD, _points_text(content.past_acceleration, content.past_acceleration_valid, d),
+        PAST_VELOCITY_LEAD, _points_text(content.past_velocity, content.past_velocity_valid & keep, d),
+        PAST_ACCELERATION_LEAD, _points_text(content.past_acceleration, content.past_acceleration_valid & keep, d),
         AGENTS_LEAD, _points_text(content.agents_xy, np.ones(len(content.agents_xy), bool), d),
         QUESTION,
     ))

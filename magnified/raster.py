@@ -39,6 +39,10 @@ class PixelMap:
         local = np.asarray(local, np.float64)
         return (local.reshape(-1, 2) @ self.local_matrix + self.offset).reshape(local.shape)
 
+    def px_to_scene(self, px: np.ndarray) -> np.ndarray:
+        """(2,) float pixel (col, row) -> (2,) scene-frame [m] (the inverse of __call__)."""
+        return np.linalg.solve(self.matrix.T, np.asarray(px, np.float64) - self.offset) + self.origin
+
     def __call__(self, xy: np.ndarray) -> np.ndarray:
         """(..., 2) scene-frame [m] -> (..., 2) float pixel (col, row)."""
         xy = np.asarray(xy, np.float64)
@@ -67,20 +71,32 @@ def _polygons(scene: Scene, kind: FeatureKind) -> list[np.ndarray]:
     return cache[kind]
 
 
-def _draw_roadgraph(img: np.ndarray, scene: Scene, to_px: PixelMap, line_px: int) -> None:
+def _segment_bounds(scene: Scene, kind: FeatureKind) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(S, 2, 2) segments of `kind`, their (S, 2) midpoints and (S,) half lengths [m] (cached)."""
+    cache = scene.roadgraph.__dict__.setdefault("_raster_segment_cache", {})
+    if kind not in cache:
+        seg = scene.roadgraph.segments(kind)  # (S, 2, 2)
+        cache[kind] = (seg, seg.mean(axis=1), 0.5 * np.linalg.norm(seg[:, 1] - seg[:, 0], axis=-1))
+    return cache[kind]
+
+
+def _draw_roadgraph(img: np.ndarray, scene: Scene, to_px: PixelMap, cfg: RasterConfig, line_px: int) -> None:
     size = img.shape[0]
     for poly in _polygons(scene, FeatureKind.CROSSWALK):
         px = to_px(poly)  # (N, 2)
         if _in_view(px[None], size, 0.0)[0]:
             cv2.fillPoly(img, [_fixed(px)], CROSSWALK_VALUE, cv2.LINE_8, SHIFT)
+    # Cull in metres first: keep segments whose circle meets the circle around the view.
+    centre = to_px.px_to_scene(np.array([size / 2.0 - 0.5, size / 2.0 - 0.5]))  # (2,) the image centre [m]
+    radius = (size / np.sqrt(2.0) + line_px) * cfg.meters_per_px  # [m] half the view's diagonal
     for kind, value in ROAD_VALUES:
-        segments = scene.roadgraph.segments(kind)  # (S, 2, 2) scene frame [m]
+        segments, mid, half = _segment_bounds(scene, kind)
         if len(segments) == 0:
             continue
-        px = to_px(segments)  # (S, 2, 2)
-        keep = _in_view(px, size, line_px)
-        if keep.any():
-            cv2.polylines(img, _fixed(px[keep]), False, value, line_px, cv2.LINE_8, SHIFT)
+        d = mid - centre  # (S, 2)
+        near = np.flatnonzero(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] <= (radius + half) ** 2)
+        if near.size:
+            cv2.polylines(img, _fixed(to_px(segments[near])), False, value, line_px, cv2.LINE_8, SHIFT)
 
 
 def _box_corners(xy: np.ndarray, heading: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
@@ -116,7 +132,7 @@ def render(scene: Scene, cfg: RasterConfig) -> np.ndarray:
     red = np.zeros((size, size), np.uint8)
     green = np.zeros((size, size), np.uint8)
     blue = np.zeros((size, size), np.uint8)
-    _draw_roadgraph(red, scene, to_px, line_px)
+    _draw_roadgraph(red, scene, to_px, cfg, line_px)
 
     tracks, t0, sdc = scene.tracks, scene.current_time_index, scene.sdc_index
     first = max(0, t0 - cfg.history_steps)

@@ -21,7 +21,7 @@ class WaypointCosts:
     overlap     (N,) int32, c_t: other agents overlapped
     offroad     (N,) bool, I_t: ego off-road
     valid       (N,) bool, the waypoint exists (was parsed); rewards are 0 elsewhere
-    jerk        (N,) float [m/s^3], max |jerk| in the window, or None
+    jerk        (N,) float [m/s^3], |jerk| of the waypoint sequence at its own rate, or None
     progress    (N,) float [m], route arc length gained over the window, or None
     infeasible  (N,) bool, any kinematically infeasible step in the window, or None
     """
@@ -123,24 +123,28 @@ def waypoint_costs(costs: PlanCosts, row: int, steps_per_waypoint: int, plan_10h
                    initial_speed: float | None = None, initial_heading: float = 0.0,
                    origin_xy=(0.0, 0.0)) -> WaypointCosts:
     """WaypointCosts of plan `row` of `costs` (10 Hz); jerk, infeasibility and (with a route)
-    progress are filled in when its 10 Hz plan (T, 2) [m] is given."""
+    progress are filled in when its 10 Hz plan (T, 2) [m] is given. Jerk and infeasibility are
+    judged at the waypoints' own rate (every `steps_per_waypoint` steps), so the kinks of a
+    linearly upsampled plan do not count as spikes."""
     s = steps_per_waypoint
     valid = ~per_waypoint(~costs.valid[row], s)  # a waypoint is scored only when its whole window is valid
     jerk = progress = infeasible = None
     if plan_10hz is not None:
         plan = np.asarray(plan_10hz, np.float64)  # (T, 2)
-        p = np.concatenate([np.asarray(origin_xy, np.float64)[None], plan])  # (T+1, 2)
-        vel = np.diff(p, axis=0) / dt  # (T, 2)
+        h = dt * s  # [s] between waypoints
+        p = np.concatenate([np.asarray(origin_xy, np.float64)[None], plan[s - 1::s]])  # (N+1, 2) waypoints
+        vel = np.diff(p, axis=0) / h  # (N, 2) [m/s]
         v0 = vel[:1] if initial_speed is None else np.array([[initial_speed * np.cos(initial_heading),
                                                              initial_speed * np.sin(initial_heading)]])
-        acc = np.diff(np.concatenate([v0, vel]), axis=0) / dt  # (T, 2)
-        jrk = np.linalg.norm(np.diff(np.concatenate([acc[:1], acc]), axis=0) / dt, axis=-1)  # (T,)
-        jerk = per_waypoint(jrk, s)
+        acc = np.diff(np.concatenate([v0, vel]), axis=0) / h  # (N, 2) [m/s^2]
+        jerk = np.linalg.norm(np.diff(np.concatenate([acc[:1], acc]), axis=0) / h, axis=-1)  # (N,) [m/s^3]
         flags, _ = kinematic_flags(plan[None], dt, None if initial_speed is None else [initial_speed],
-                                   initial_heading, np.asarray(origin_xy, np.float64)[None])
+                                   initial_heading, np.asarray(origin_xy, np.float64)[None],
+                                   costs.valid[row][None], window_steps=s)
         infeasible = per_waypoint(flags[0], s)
         if route_xy is not None:
-            arc, ok = route_arc_length(np.concatenate([p[:1], plan[s - 1::s]]), route_xy, route_valid)  # (N+1,)
+            rv = np.ones(len(route_xy), bool) if route_valid is None else route_valid
+            arc, ok = route_arc_length(p, route_xy, rv)  # (N+1,)
             progress = np.diff(arc) if ok.all() else np.zeros(len(arc) - 1)
     return WaypointCosts(overlap=per_waypoint(costs.overlap[row], s).astype(np.int32),
                          offroad=per_waypoint(costs.offroad[row] & costs.offroad_valid[row], s), valid=valid,

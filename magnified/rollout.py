@@ -60,7 +60,7 @@ class RolloutLimits:
         return cls(vocab_size=vocab_size, max_raster_px=cfg.raster.raster_px,
                    max_prompt_tokens=cfg.model.max_prompt_tokens, max_output_tokens=cfg.model.max_output_tokens,
                    max_waypoints=cfg.model.max_output_tokens,  # a waypoint takes more than one token
-                   max_payload_bytes=min(cfg.transport.max_message_mb, 1024) * 2**20)
+                   max_payload_bytes=min(cfg.transport.max_message_mb, 256) * 2**20)
 
 
 @dataclass(frozen=True)

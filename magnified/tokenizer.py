@@ -34,8 +34,8 @@ def default_pieces() -> list[str]:
     """The built-in multi-character vocabulary: prompt phrases, separators and number chunks."""
     from magnified.prompt import PHRASES  # the prompt owns its sentence pieces
 
-    ints = [str(i) for i in range(MAX_INT_PIECE + 1)] + [f"-{i}" for i in range(MAX_INT_PIECE + 1)]
-    comma_ints = [f", {i}" for i in range(MAX_COMMA_INT_PIECE + 1)] + [f", -{i}" for i in range(MAX_COMMA_INT_PIECE + 1)]
+    ints = [f"{sign}{i}" for sign in ("", "-") for i in range(MAX_INT_PIECE + 1)]
+    comma_ints = [f", {sign}{i}" for sign in ("", "-") for i in range(MAX_COMMA_INT_PIECE + 1)]
     fracs = [f".{i}" for i in range(10)] + [f".{i:02d}" for i in range(100)]
     words = [" and ", ", ", "and", " ", "-"]
     pieces = list(PHRASES) + words + comma_ints + ints + fracs

@@ -117,6 +117,8 @@ def decode_plan(text: str, num_waypoints: int) -> DecodeResult:
         return _result(points, spans, "malformed", pos, text)
 
     pos = _SPACE.match(text, 0).end()
+    if num_waypoints <= 0:  # nothing is expected: any text is too much
+        return _result([], [], "ok" if pos >= end else "too_many", None if pos >= end else pos, text)
     while True:
         start = pos
         x = _number(text, pos)

@@ -1,7 +1,6 @@
 """Self-describing weight blobs: safetensors bytes whose metadata carry the config and tokenizer."""
 from __future__ import annotations
 
-import json
 import tempfile
 from pathlib import Path
 
@@ -10,10 +9,7 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 from magnified.config import Config, load_config, to_toml
-
-
-class WeightsError(ValueError):
-    """A weights blob is not a safetensors file made by pack_weights."""
+from magnified.weights_integrity import WeightsRefused, safetensors_header
 
 
 def pack_weights(policy: torch.nn.Module, tokenizer, cfg: Config, version: int) -> bytes:
@@ -29,19 +25,10 @@ def pack_weights(policy: torch.nn.Module, tokenizer, cfg: Config, version: int) 
 
 
 def read_metadata(blob: bytes) -> dict[str, str]:
-    """The safetensors header metadata, checking the framing (8-byte little-endian length + JSON)."""
-    if len(blob) < 8:
-        raise WeightsError("weights blob shorter than a safetensors header")
-    n = int.from_bytes(blob[:8], "little")
-    if n <= 0 or 8 + n > len(blob):
-        raise WeightsError(f"weights blob declares a {n}-byte header in {len(blob)} bytes: not safetensors")
-    try:
-        header = json.loads(blob[8:8 + n])
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise WeightsError(f"weights header is not JSON: not safetensors ({e})") from None
-    meta = header.get("__metadata__") if isinstance(header, dict) else None
+    """The magnified metadata of a safetensors blob (framing checked by weights_integrity)."""
+    meta = safetensors_header(blob).get("__metadata__")
     if not isinstance(meta, dict) or meta.get("format") != "magnified-weights-1":
-        raise WeightsError("weights blob lacks magnified metadata")
+        raise WeightsRefused("weights blob lacks magnified metadata")
     return meta
 
 

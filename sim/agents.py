@@ -5,6 +5,7 @@ import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
 
 from magnified.scene import Scene
 
@@ -17,6 +18,7 @@ MAX_DECEL = 10.0  # [m/s^2] hard braking limit of the IDM output
 STATIC_SPEED = 1.0  # [m/s] agents whose logged speed never reaches this stay where they are
 LEAD_LATERAL_M = 1.75  # [m] an object this close to an agent's path (half a 3.5 m lane) can lead it
 PATH_EXTENSION_M = 200.0  # [m] each path continues straight past its last logged point
+PATH_TOLERANCE_M = 0.02  # [m] logged paths are simplified to within this of the logged points
 _DEDUP_M = 1e-3  # [m] consecutive logged points closer than this are one path vertex
 
 
@@ -62,12 +64,13 @@ class IDMState:
 
 
 def _agent_path(xy: np.ndarray, valid: np.ndarray, heading: float, t0: int) -> tuple[np.ndarray, float]:
-    """One agent's logged path (deduplicated, extended straight past its end) and its arc length at t0."""
-    idx = np.flatnonzero(valid)
-    pts = xy[idx]
+    """One agent's logged path, simplified (Douglas-Peucker, PATH_TOLERANCE_M) and extended straight past
+    its end, and the arc length along it of the agent's position at t0."""
+    pts = xy[np.flatnonzero(valid)]
     keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > _DEDUP_M])
-    vertex_of = np.cumsum(keep) - 1  # logged step -> path vertex
     pts = pts[keep]
+    if len(pts) >= 3:
+        pts = np.asarray(shapely.LineString(pts).simplify(PATH_TOLERANCE_M, preserve_topology=False).coords)[:, :2]
     if len(pts) >= 2:
         direction = pts[-1] - pts[-2]
     else:
@@ -75,8 +78,8 @@ def _agent_path(xy: np.ndarray, valid: np.ndarray, heading: float, t0: int) -> t
     direction = direction / max(np.linalg.norm(direction), 1e-9)
     pts = np.concatenate([pts, pts[-1:] + PATH_EXTENSION_M * direction])
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
-    at_t0 = vertex_of[np.searchsorted(idx, t0)]
-    return pts, float(s[at_t0])
+    s_t0, _, _ = _project(pts[None], s[None], xy[t0][None])  # (1, 1)
+    return pts, float(s_t0[0, 0])
 
 
 def _interp_path(path_xy: np.ndarray, path_s: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -102,9 +105,10 @@ def _project(path_xy: np.ndarray, path_s: np.ndarray, pts: np.ndarray) -> tuple[
     d = path_xy[:, 1:] - a  # (A, S, 2)
     len2 = np.maximum((d * d).sum(-1), 1e-12)  # (A, S)
     rel = pts[None, :, None, :] - a[:, None]  # (A, O, S, 2)
-    u = np.clip((rel * d[:, None]).sum(-1) / len2[:, None], 0.0, 1.0)  # (A, O, S)
-    closest = a[:, None] + u[..., None] * d[:, None]  # (A, O, S, 2)
-    dist2 = ((pts[None, :, None, :] - closest) ** 2).sum(-1)  # (A, O, S)
+    dot = np.einsum("aosk,ask->aos", rel, d)  # (A, O, S)
+    u = np.clip(dot / len2[:, None], 0.0, 1.0)  # (A, O, S)
+    # |rel - u d|^2 without building the closest points
+    dist2 = np.maximum(np.einsum("aosk,aosk->aos", rel, rel) - 2 * u * dot + u * u * len2[:, None], 0.0)  # (A, O, S)
     dist2 = np.where(len2[:, None] > 1e-10, dist2, np.inf)  # padding segments never match
     best = dist2.argmin(axis=-1)  # (A, O)
     ai = np.arange(path_xy.shape[0])[:, None]

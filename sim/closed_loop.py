@@ -9,7 +9,7 @@ import numpy as np
 
 from magnified.config import Config
 from magnified.geometry import box_corners
-from magnified.metrics import (Masked, ade_fde, aggregate, kinematic_infeasibility, logged_future, metric_record,
+from magnified.metrics import (Masked, PlanCosts, ade_fde, aggregate, kinematic_infeasibility, logged_future, metric_record,
                                route_progress, scene_metrics, score_plans_against)
 from magnified.scene import FeatureKind, Scene
 from magnified.trajectory_text import upsample
@@ -50,6 +50,7 @@ class SceneResult:
     open_loop_error          (H,) float [m] the t0 plan's L2 to the log; open_loop_error_valid (H,) bool
     log_divergence           (H,) float [m] the executed ego's L2 to the log; log_divergence_valid (H,) bool
     num_replans              policy calls made for this scene (the t0 plan included)
+    overlap_by_step          (H,) int32 closed-loop c_t; offroad_by_step (H,) bool closed-loop I_t
     final_state              SimState at the end (kept for videos), or None
     plans                    ((step, (M, 2) world-frame plan at sim_hz), ...) executed from each step, or ()
     """
@@ -63,12 +64,17 @@ class SceneResult:
     log_divergence: np.ndarray
     log_divergence_valid: np.ndarray
     num_replans: int
+    overlap_by_step: np.ndarray
+    offroad_by_step: np.ndarray
     final_state: simulator.SimState | None = None
     plans: tuple = ()
 
     def to_json(self) -> dict:
+        hits, off = np.flatnonzero(self.overlap_by_step), np.flatnonzero(self.offroad_by_step)
         return {"index": self.index, "scenario_id": self.scenario_id, "num_replans": self.num_replans,
                 "open_loop": self.open_loop, "closed_loop": self.closed_loop,
+                "first_overlap_step": int(hits[0]) + 1 if len(hits) else None,
+                "first_offroad_step": int(off[0]) + 1 if len(off) else None,
                 "open_loop_error": _list(self.open_loop_error, self.open_loop_error_valid),
                 "log_divergence": _list(self.log_divergence, self.log_divergence_valid)}
 
@@ -136,31 +142,42 @@ def _policy_inputs(planner, states: list[simulator.SimState]) -> list[Scene]:
     return [simulator.observe(s) for s in states]
 
 
-def closed_loop_record(state: simulator.SimState, parse_failures: float, dt: float) -> tuple[dict, np.ndarray, np.ndarray]:
-    """Closed-loop metric record of a finished simulation, and the (H,) log divergence with its mask."""
-    log, t0, sdc = state.log, state.start, state.sdc
-    xy, heading, valid = simulator.executed(state)  # (A, H, 2), (A, H), (A, H)
-    h = xy.shape[1]
-    others = np.flatnonzero(np.arange(xy.shape[0]) != sdc)
-    sl = slice(t0 + 1, t0 + 1 + h)
-    corners = box_corners(xy[others, :, 0], xy[others, :, 1], heading[others],
-                          state.length[others, sl], state.width[others, sl])  # (A-1, H, 4, 2)
-    ego_xy, ego_heading = xy[sdc][None], heading[sdc][None]  # (1, H, 2), (1, H)
+def score_executed(log: Scene, ego_xy: np.ndarray, ego_heading: np.ndarray, agent_corners: np.ndarray,
+                   agent_valid: np.ndarray, parse_failures: float, dt: float) -> tuple[dict, np.ndarray, np.ndarray, PlanCosts]:
+    """Closed-loop metric record of an executed ego path against the agents as they were simulated.
+
+    log: the log Scene (world frame, its current time = the start); ego_xy (H, 2) and ego_heading (H,)
+    at steps start+1..start+H; agent_corners (A, H, 4, 2) and agent_valid (A, H), the other agents
+    at those steps. Returns the record, the (H,) L2 to the logged ego with its validity mask, and the
+    per-step costs (one row).
+    """
+    t0, sdc = log.current_time_index, log.sdc_index
+    h = len(ego_xy)
+    xy, heading = np.asarray(ego_xy, np.float64)[None], np.asarray(ego_heading, np.float64)[None]  # (1, H, 2), (1, H)
     size = (float(log.tracks.length[sdc, t0]), float(log.tracks.width[sdc, t0]))
-    costs = score_plans_against(ego_xy, ego_heading, size, corners, valid[others],
-                                log.roadgraph.segments(FeatureKind.ROAD_EDGE))
+    costs = score_plans_against(xy, heading, size, agent_corners, agent_valid, log.roadgraph.segments(FeatureKind.ROAD_EDGE))
     log_xy, log_ok = logged_future(log, h)
     origin = log.sdc_xy[t0]
     if log.route is not None:
-        progress = route_progress(ego_xy, log.route.xy, log.route.valid, log_xy[None], log_ok[None], None, origin)
+        progress = route_progress(xy, log.route.xy, log.route.valid, log_xy[None], log_ok[None], None, origin)
     else:
         progress = Masked(np.zeros(1), np.zeros(1, bool))
-    infeasible = kinematic_infeasibility(ego_xy, dt, initial_speed=float(log.tracks.speed[sdc, t0]),
+    infeasible = kinematic_infeasibility(xy, dt, initial_speed=float(log.tracks.speed[sdc, t0]),
                                          initial_heading=float(log.tracks.heading[sdc, t0]), origin_xy=origin)
-    rec = metric_record(ade_fde(ego_xy, log_xy[None], log_ok[None], 1.0 / dt), costs, 0, progress, infeasible, False)
+    rec = metric_record(ade_fde(xy, log_xy[None], log_ok[None], 1.0 / dt), costs, 0, progress, infeasible, False)
     rec["parse_failure_rate"] = float(parse_failures)  # the share of this scene's plans that failed to parse
-    div = np.linalg.norm(ego_xy[0] - log_xy, axis=-1)
-    return rec, div, log_ok.copy()
+    return rec, np.linalg.norm(xy[0] - log_xy, axis=-1), log_ok.copy(), costs
+
+
+def closed_loop_record(state: simulator.SimState, parse_failures: float, dt: float) -> tuple[dict, np.ndarray, np.ndarray, PlanCosts]:
+    """score_executed for a finished simulation."""
+    xy, heading, valid = simulator.executed(state)  # (A, H, 2), (A, H), (A, H)
+    sdc, h = state.sdc, xy.shape[1]
+    others = np.flatnonzero(np.arange(xy.shape[0]) != sdc)
+    sl = slice(state.start + 1, state.start + 1 + h)
+    corners = box_corners(xy[others, :, 0], xy[others, :, 1], heading[others],
+                          state.length[others, sl], state.width[others, sl])  # (A-1, H, 4, 2)
+    return score_executed(state.log, xy[sdc], heading[sdc], corners, valid[others], parse_failures, dt)
 
 
 def evaluate_batch(scenes: list[Scene], planner, settings: EvalSettings, first_index: int = 0,
@@ -207,10 +224,11 @@ def evaluate_batch(scenes: list[Scene], planner, settings: EvalSettings, first_i
         timing.sim_steps += n * len(states)
     out = []
     for i, st in enumerate(states):
-        rec, div, div_ok = closed_loop_record(st, failures[i] / replans, dt)
+        rec, div, div_ok, costs = closed_loop_record(st, failures[i] / replans, dt)
         keep = first_index + i < keep_traces
         out.append(SceneResult(first_index + i, st.log.scenario_id, open_records[i], rec, ol_err[i][0], ol_err[i][1],
-                               div, div_ok, replans, st if keep else None, tuple(traces[i]) if keep else ()))
+                               div, div_ok, replans, costs.overlap[0], costs.offroad[0],
+                               st if keep else None, tuple(traces[i]) if keep else ()))
     timing.sim_s = (time.perf_counter() - t_start) - timing.policy_s
     return out, timing
 

@@ -21,13 +21,15 @@ from sim.closed_loop import EvalSettings, SceneResult, Timing, evaluate_batch, s
 from sim.policies import POLICIES, make_planner, policy_name
 
 DEFAULT_RUN = "runs/rlft"  # the newest RLFT checkpoint is evaluated when --policy is not given
+LIVE_HIGHWAY = "highway:"  # --scenes highway:ENV_ID runs live highway-env episodes (sim.closed_loop_highway)
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m sim.closed_loop_eval", description=__doc__.splitlines()[0])
     p.add_argument("--policy", default=None,
                    help=f"checkpoint directory, or one of {', '.join(POLICIES)} (default: the newest under {DEFAULT_RUN})")
-    p.add_argument("--scenes", default=None, help="glob, directory or file of scene shards (default: data.eval_glob)")
+    p.add_argument("--scenes", default=None, help="glob, directory or file of scene shards (default: data.eval_glob), or highway:ENV_ID for "
+                        "live highway-env episodes (e.g. highway:highway-v0; no videos, one process)")
     p.add_argument("--out", default=None, help="output directory (default: runs/eval/<policy name>)")
     p.add_argument("--replan-every", type=int, default=None, help="re-plan period K [10 Hz steps] (eval.replan_every)")
     p.add_argument("--agents", choices=("log", "idm"), default=None, help="how other agents move (eval.agents)")
@@ -89,6 +91,12 @@ def run(policy: str, scenes_spec: str, cfg: Config, video: int = 0, progress: bo
 
     from sim.womd import SceneDataset
 
+    if scenes_spec.startswith(LIVE_HIGHWAY):
+        from sim.closed_loop_highway import evaluate_highway
+
+        n = cfg.eval.num_scenes if cfg.eval.num_scenes > 0 else cfg.data.num_eval_scenes
+        env_id = scenes_spec[len(LIVE_HIGHWAY):] or cfg.data.highway_env
+        return evaluate_highway(env_id, n, make_planner(policy, cfg), EvalSettings.from_config(cfg))
     dataset = SceneDataset(scenes_spec, skip_bad=cfg.data.skip_bad_records)
     n = len(dataset) if cfg.eval.num_scenes <= 0 else min(cfg.eval.num_scenes, len(dataset))
     if n == 0:
@@ -134,7 +142,7 @@ def write_outputs(out: Path, results: list[SceneResult], timing: Timing, cfg: Co
     title = f"{name}, K={cfg.eval.replan_every}, agents={cfg.eval.agents}, {len(results)} scenes"
     eval_report.plot_divergence(out / "log_divergence.png", summary, cfg.trajectory.sim_hz, title)
     eval_report.plot_metrics(out / "metrics.png", summary, title)
-    for r in results[:video]:
+    for r in [r for r in results if r.final_state is not None][:video]:
         images = vid.frames(r.final_state, r.plans)
         stem = f"scene_{r.index:04d}_{_safe(r.scenario_id)}"
         vid.write_mp4(out / "videos" / f"{stem}.mp4", images)
@@ -169,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
 
     print(table(Summary(metrics["open_loop"], metrics["closed_loop"], metrics["compounding"])))
     total = time.perf_counter() - t0
-    print(f"{len(results)} scenes in {total:.1f} s (policy {timing.policy_s:.1f} s, simulation {timing.sim_s:.1f} s); "
+    print(f"{len(results)} scenes in {total:.1f} s (policy {timing.policy_s:.2f} s, simulation {timing.sim_s:.2f} s); "
           f"wrote {out}/metrics.json")
     return 0
 

@@ -12,7 +12,7 @@ from magnified.geometry import box_corners
 from magnified.metrics import score_plans_against
 from magnified.raster import render as render_raster
 from magnified.route import sample_route
-from magnified.scene import FeatureKind, Scene
+from magnified.scene import FeatureKind, Frame, Scene
 from magnified.trajectory_text import upsample
 from sim import simulator
 from sim.dynamics import get_dynamics
@@ -111,7 +111,7 @@ class LogReplayEnv(gym.Env):
         if len(plan10) < n:
             plan10 = np.concatenate([plan10, np.repeat(plan10[-1:] if len(plan10) else np.zeros((1, 2)), n - len(plan10), 0)])
         pose = st.ego_pose()
-        world = simulator.observe(st).ego_frame().to_world(plan10)  # (M, 2)
+        world = Frame((float(pose[0]), float(pose[1])), float(pose[2])).to_world(plan10)  # (M, 2) world frame
         self._plans.append((st.timestep - st.start, world))
         rollout = self.dynamics(world[None, :n], pose[None], st.dt)
         overlap, offroad = np.zeros(n), np.zeros(n)

@@ -51,7 +51,7 @@ def plot_divergence(path: Path, summary: Summary, hz: float, title: str) -> None
     for key, label in (("log_divergence_by_time", "closed loop (executed ego)"),
                        ("open_loop_error_by_time", "open loop (t0 plan)")):
         v = np.array([np.nan if x is None else x for x in summary.compounding[key]], float)
-        ax.plot((np.arange(len(v)) + 1) / hz, v, label=label)
+        ax.plot((np.arange(len(v)) + 1) / hz, v, label=label, linestyle="-" if key.startswith("log") else "--")
     ax.set_xlabel("time after t0 [s]")
     ax.set_ylabel("L2 to the log [m]")
     ax.set_title(title)

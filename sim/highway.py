@@ -7,15 +7,19 @@ mirror image. Every Scene here is therefore highway-env's world with y negated: 
 headings -h, velocities (vx, -vy). Distances, boxes and overlaps are unchanged; traffic keeps to
 the right, roundabouts turn counter-clockwise, and +y is left of travel, as in WOMD.
 
-Map. Lanes are sampled at ~1 m; entry/exit lanes follow the network graph with highway-env's own
+Map. Lanes are sampled at <= 1 m; entry/exit lanes follow the network graph with highway-env's own
 `next_lane` rule (same lane index when the next road has as many lanes, else the nearest lane);
 left/right neighbours are the lanes at index -1/+1 of the same road that run the same way. Road
-lines come from each lane side's LineType. Road edges are the boundary of the union of all lane
-strips (shapely), exterior rings counter-clockwise and holes clockwise, so the road is on the LEFT
-of every edge (WOMD). Holes under MIN_HOLE_AREA_M2 are dropped as joins between lane strips.
-Known limits: where lanes meet at an angle (roundabout entries, junction corners) the union's
-outline is a polygonal approximation of a kerb; the far ends of the network (and of the Scene's
-map box, for highway-v0's 10 km road) are cut square, so a plan driving past them is off-road.
+lines come from each lane side's LineType (STRIPED -> broken white, CONTINUOUS(_LINE) -> solid
+white, NONE -> no line). Road edges (BOUNDARY) are the outline of the union of all lane strips
+(shapely): exterior rings counter-clockwise and holes clockwise, so the road is on the LEFT of
+every edge (WOMD) and the signed distance to the nearest edge is positive off the road. This
+makes every lane side without a neighbouring lane an edge, however the lanes are connected.
+Where a lane joins another part-way (roundabout entries and exits) its strip is grown 3 m past
+that end to close the notch its square cap leaves; holes under MIN_HOLE_AREA_M2 are seams.
+Known limits: at such joins the kerb is a polygonal approximation; the far ends of the network
+are cut square (a kerb across the road), so driving past them is off-road. A Scene's map is cut
+to a box (highway-v0's road is 10 km long); its edges stop at the box, with no kerb there.
 
 Time. The adapter steps 0.1 s per step (simulation_frequency a multiple of 10 Hz, policy 10 Hz)
 by calling `road.act(); road.step(dt)` itself, plus the env's own per-step hook (intersection-v0
@@ -25,7 +29,6 @@ spawns and removes vehicles). highway-env keeps no history, so the adapter recor
 """
 from __future__ import annotations
 
-import copy
 import dataclasses
 import warnings
 from collections import deque
@@ -36,7 +39,6 @@ import gymnasium as gym
 import highway_env  # noqa: F401  (registers the envs)
 import numpy as np
 import shapely
-from highway_env.envs.intersection_env import IntersectionEnv
 from highway_env.road.lane import AbstractLane, CircularLane, LineType, SineLane, StraightLane
 from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
@@ -44,7 +46,7 @@ from highway_env.vehicle.objects import Landmark, Obstacle
 
 from magnified.route import build_route
 from magnified.scene import (FeatureKind, Frame, LaneType, MapFeature, ObjectType, RoadEdgeType, Roadgraph,
-                             Route, Scene, SceneError, Tracks, wrap_angle)
+                             Route, Scene, Tracks, wrap_angle)
 from magnified.trajectory_text import upsample
 from sim.dynamics import get_dynamics
 
@@ -53,6 +55,9 @@ NUM_STEPS = 91  # WOMD scenario length
 CURRENT_INDEX = 10  # WOMD current time index: 1 s of history
 LANE_SPACING_M = 1.0  # [m] lane / line sample spacing
 COARSE_SPACING_M = 10.0  # [m] first pass when clipping long lanes to a box
+JOIN_EXTENSION_M = 3.0  # [m] lane strips grow this far past ends that join another lane off its ends
+JOIN_FLUSH_M = 0.5  # [m] a lane end this close to the next lane's start joins it flush
+JOIN_REACH_M = 10.0  # [m] a lane end this far past another lane's ends may still join its side
 MIN_HOLE_AREA_M2 = 2.0  # [m^2] smaller holes in the lane union are seams between strips, not islands
 UNION_EPS_M = 0.05  # [m] strips are grown by this before the union (closing seams) and shrunk after
 VEHICLE_HEIGHT_M = 1.5  # [m] highway-env vehicles are flat; WOMD wants a height
@@ -63,7 +68,8 @@ LINE_ID0, EDGE_ID0 = 100_000, 200_000  # feature id bases: lanes are 1..L, lines
 EGO_TRACK_ID = 0
 
 # highway-env's intersection-v0 rewrites these IDMVehicle class attributes when it builds its
-# traffic; they are restored before every reset so each episode depends on its seed alone.
+# traffic; they are restored before every reset so each episode depends on its seed alone. (Live
+# adapters of intersection-v0 and another env stepped in turn in one process still share them.)
 _IDM_DEFAULTS = {k: getattr(IDMVehicle, k) for k in ("DISTANCE_WANTED", "COMFORT_ACC_MAX", "COMFORT_ACC_MIN")}
 
 
@@ -77,10 +83,6 @@ def _intersection_step(env) -> None:
 class EnvSpec:
     lane_type: LaneType
     after_step: Callable | None = None  # env-specific work its own step() does after simulating
-
-
-def _registry(**specs: EnvSpec) -> dict[str, EnvSpec]:
-    return dict(specs)
 
 
 ENVS: dict[str, EnvSpec] = {
@@ -122,17 +124,53 @@ def lane_xy(lane: AbstractLane, s: np.ndarray, lateral: np.ndarray | float) -> n
     return np.array([lane.position(float(a), float(b)) for a, b in zip(s, lat)]).reshape(-1, 2)
 
 
+def _in_box(xy: np.ndarray, box: tuple[float, float, float, float]) -> np.ndarray:
+    return (xy[:, 0] >= box[0]) & (xy[:, 0] <= box[2]) & (xy[:, 1] >= box[1]) & (xy[:, 1] <= box[3])
+
+
 def _lane_samples(lane: AbstractLane, box: tuple[float, float, float, float] | None) -> np.ndarray | None:
-    """Longitudinal samples [m] ~1 m apart, over the part of the lane inside `box` (Scene frame)."""
+    """Longitudinal samples [m] at most ~1 m apart, over the part of the lane inside `box` (Scene frame)."""
     lo, hi = 0.0, float(lane.length)
     if box is not None:
         coarse = np.linspace(lo, hi, int(np.ceil(hi / COARSE_SPACING_M)) + 1)
-        xy = flip(lane_xy(lane, coarse, 0.0))
-        inside = np.flatnonzero((xy[:, 0] >= box[0]) & (xy[:, 0] <= box[2]) & (xy[:, 1] >= box[1]) & (xy[:, 1] <= box[3]))
+        inside = np.flatnonzero(_in_box(flip(lane_xy(lane, coarse, 0.0)), box))
         if len(inside) == 0:
             return None
         lo, hi = coarse[max(inside[0] - 1, 0)], coarse[min(inside[-1] + 1, len(coarse) - 1)]
-    return np.linspace(lo, hi, max(int(np.ceil((hi - lo) / LANE_SPACING_M)), 1) + 1)
+    n = max(int(np.ceil((hi - lo) / LANE_SPACING_M)), 1)
+    step = np.linalg.norm(np.diff(lane_xy(lane, np.linspace(lo, hi, n + 1), 0.0), axis=0), axis=1).max()
+    if step > LANE_SPACING_M:  # s is not arc length on a sine lane
+        n = int(np.ceil(n * step / LANE_SPACING_M))
+    return np.linspace(lo, hi, n + 1)
+
+
+def _strip_extensions(network: RoadNetwork, exits: dict[tuple, list]) -> dict[tuple, tuple[float, float]]:
+    """{lane: (before_m, after_m)} to grow lane strips by where a lane joins another off its ends.
+
+    A lane that merges into (or leaves) the side of another, like a roundabout entry, ends in a
+    square cap that leaves a notch of uncovered road; highway-env itself counts a vehicle as on a
+    lane up to 5 m past its ends. Flush joins (end = next lane's start) need nothing, and a lane
+    that just ends beside the next one (merge-v0's ramp, a lane change away) keeps its square end.
+    """
+    def overlaps(point: np.ndarray, lane: AbstractLane, other: AbstractLane) -> bool:
+        s, lat = lane.local_coordinates(point)
+        reach = 0.5 * (lane.width_at(s) + other.width_at(0.0)) - JOIN_FLUSH_M
+        return -JOIN_REACH_M <= s <= lane.length + JOIN_REACH_M and abs(lat) < reach
+
+    out = {index: [0.0, 0.0] for index in exits}
+    for index, outs in exits.items():
+        a = network.get_lane(index)
+        a_end = a.position(a.length, 0.0)
+        for e_index in outs:
+            e = network.get_lane(e_index)
+            e_start = e.position(0.0, 0.0)
+            if np.linalg.norm(a_end - e_start) <= JOIN_FLUSH_M:
+                continue
+            if overlaps(a_end, e, a):
+                out[index][1] = JOIN_EXTENSION_M
+            if overlaps(e_start, a, e):
+                out[e_index][0] = JOIN_EXTENSION_M
+    return {k: (a, b) for k, (a, b) in out.items()}
 
 
 def _exits(network: RoadNetwork, index: tuple) -> list[tuple]:
@@ -162,7 +200,7 @@ def _ring_pieces(ring: np.ndarray, box: tuple[float, float, float, float] | None
     """A closed ring (N, 2) as polylines: itself, or its maximal runs of vertices inside `box`."""
     if box is None:
         return [ring]
-    inside = (ring[:, 0] >= box[0]) & (ring[:, 0] <= box[2]) & (ring[:, 1] >= box[1]) & (ring[:, 1] <= box[3])
+    inside = _in_box(ring, box)
     if inside.all():
         return [ring]
     pts, mask = ring[:-1], inside[:-1]  # drop the closing duplicate, then start at an outside vertex
@@ -212,25 +250,32 @@ def network_roadgraph(network: RoadNetwork, lane_type: LaneType = LaneType.UNDEF
             sampled[index] = s
     ids = lambda lst: tuple(lane_ids[i] for i in lst if i in sampled)  # noqa: E731
     entries: dict[tuple, list] = {index: [] for index in sampled}
-    exits = {index: [e for e in _exits(network, index) if e in sampled] for index in sampled}
+    all_exits = {index: _exits(network, index) for index in indices}
+    grow = _strip_extensions(network, all_exits)
+    exits = {index: [e for e in all_exits[index] if e in sampled] for index in sampled}
     for index, outs in exits.items():
         for e in outs:
             entries[e].append(index)
     lanes, lines, strips, seen_lines = [], [], [], set()
     for index, s in sampled.items():
         lane = network.get_lane(index)
-        half = 0.5 * np.array([lane.width_at(float(v)) for v in s])
-        centre, left, right = (flip(lane_xy(lane, s, d)) for d in (0.0, -half, half))  # -lateral = left
+        before, after = grow[index]
+        head = [s[0] - before] if before and s[0] == 0.0 else []
+        tail = [s[-1] + after] if after and s[-1] == lane.length else []
+        s_strip = np.concatenate([head, s, tail])
+        half = 0.5 * np.array([lane.width_at(float(v)) for v in s_strip])
+        left, right = (flip(lane_xy(lane, s_strip, d)) for d in (-half, half))  # highway-env's -lateral is left
+        strips.append(np.concatenate([left, right[::-1]]))
+        cut = slice(len(head), len(s_strip) - len(tail))  # the lane itself, without the strip's growth
         left_n, right_n = _neighbours(network, index)
-        lanes.append(_feature(lane_ids[index], FeatureKind.LANE, centre, subtype=int(lane_type),
+        lanes.append(_feature(lane_ids[index], FeatureKind.LANE, flip(lane_xy(lane, s, 0.0)), subtype=int(lane_type),
                               entry_lanes=ids(entries[index]), exit_lanes=ids(exits[index]),
                               left_neighbors=ids(left_n), right_neighbors=ids(right_n),
                               speed_limit_mph=float(lane.speed_limit or 0.0) * MPS_TO_MPH))
-        strips.append(np.concatenate([left, right[::-1]]))
-        for side, xy in enumerate((left, right)):
+        for side, xy in enumerate((left[cut], right[cut])):
             kind = LINE_TYPE.get(lane.line_types[side]) if lane.line_types else None
             key = frozenset(tuple(np.round(p, 1)) for p in (xy[0], xy[-1], xy[len(xy) // 2]))
-            if kind is None or key in seen_lines:
+            if kind is None or key in seen_lines:  # a line two lanes share is written once
                 continue
             seen_lines.add(key)
             lines.append(_feature(LINE_ID0 + 2 * (lane_ids[index] - 1) + side, FeatureKind.ROAD_LINE, xy, subtype=kind))
@@ -280,7 +325,7 @@ class AdapterEgo(IDMVehicle):
 
 def make_env(env_id: str, config_overrides: dict | None = None):
     """The unwrapped highway-env env, 10 Hz policy steps, rendering off."""
-    spec = env_spec(env_id)
+    env_spec(env_id)  # rejects unsupported ids
     config = {"simulation_frequency": 10, "policy_frequency": 10, "offscreen_rendering": True}
     config.update(config_overrides or {})
     sim_hz = config["simulation_frequency"]
@@ -289,7 +334,6 @@ def make_env(env_id: str, config_overrides: dict | None = None):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)  # "merge-v0 is out of date"
         env = gym.make(env_id, render_mode=None, config=config, disable_env_checker=True)
-    env.unwrapped.adapter_spec = spec
     return env
 
 
@@ -315,8 +359,9 @@ def advance(env) -> None:
         u.road.step(1.0 / sim_hz)
         u.steps += 1
     u.time += STEP_S
-    if u.adapter_spec.after_step is not None:
-        u.adapter_spec.after_step(u)
+    after_step = env_spec(u.spec.id).after_step
+    if after_step is not None:
+        after_step(u)
 
 
 # ----------------------------------------------------------------------------- tracks
@@ -517,7 +562,11 @@ class HighwayAdapter:
                 nxt = net.next_lane(index, route=route, position=lane.position(lane.length, 0.0))
                 if nxt == index:  # the network ends here
                     break
-                s, index, lane = s - lane.length, nxt, net.get_lane(nxt)
+                # Carry on from where the lane's end projects onto the next (not its start: a roundabout
+                # entry joins the ring part-way along a ring lane).
+                end, over = lane.position(lane.length, 0.0), s - lane.length
+                index, lane = nxt, net.get_lane(nxt)
+                s = lane.local_coordinates(end)[0] + over
             if s > lane.length:
                 break
             xy[k], valid[k] = flip(lane.position(s, 0.0)), True

@@ -71,6 +71,10 @@ def draw_frame(state: SimState, step: int, plans: tuple, px: int = FRAME_PX) -> 
     cv2.fillPoly(img, [view(ego)], COLOURS["ego"], cv2.LINE_AA, _SHIFT)
     label = f"{log.scenario_id}  t={(step - start) / 10:.1f}s" + ("  OVERLAP" if hit.any() else "")
     cv2.putText(img, label, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, COLOURS["text"], 1, cv2.LINE_AA)
+    x = 8
+    for name, text in (("executed", "executed"), ("plan", "plan"), ("log", "log"), ("agent", "agents")):
+        cv2.putText(img, text, (x, px - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.45, COLOURS[name], 1, cv2.LINE_AA)
+        x += 12 * len(text) + 16
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 

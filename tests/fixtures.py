@@ -111,10 +111,10 @@ def straight_road_scene(num_lanes: int = 2, lane_width: float = 3.7, length_m: f
         ego_xy = np.stack([ego_speed * t, np.zeros_like(t)], axis=1)  # (T, 2)
     ego_xy = np.asarray(ego_xy, np.float64)
     step = np.diff(ego_xy, axis=0)
-    ego_heading = np.arctan2(step[:, 1], step[:, 0])
+    step = np.concatenate([step, step[-1:]])  # (T, 2) towards the next position; the last step repeats
     moving = np.linalg.norm(step, axis=1) > 1e-6
-    ego_heading = np.concatenate([ego_heading, ego_heading[-1:]])  # hold the last heading
-    ego_heading = np.where(np.concatenate([moving, moving[-1:]]), ego_heading, 0.0)
+    last = np.maximum.accumulate(np.where(moving, np.arange(NUM_STEPS), -1))  # hold the heading while stopped
+    ego_heading = np.where(last >= 0, np.arctan2(step[np.maximum(last, 0), 1], step[np.maximum(last, 0), 0]), 0.0)
     xy = [ego_xy]
     heading = [ego_heading]
     for a in agents:

@@ -4,7 +4,7 @@ import pytest
 import shapely
 
 from magnified import geometry
-from magnified.geometry import box_corners, boxes_overlap, plan_headings, signed_distance_to_edges
+from magnified.geometry import EdgeIndex, box_corners, boxes_overlap, plan_headings, signed_distance_to_edges
 from tests.fixtures import convex_polygon, ring_segments
 
 
@@ -107,12 +107,16 @@ def test_cell_path_equals_dense_path():
     x = np.linspace(-50, 150, 2001)
     lower = np.stack([x, 3 * np.sin(x / 15) - 4], 1)
     upper = np.stack([x[::-1], 3 * np.sin(x[::-1] / 15) + 4], 1)
-    segs = np.concatenate([np.stack([lower[:-1], lower[1:]], 1), np.stack([upper[:-1], upper[1:]], 1)])
-    pts = np.stack([rng.uniform(-60, 160, 2000), rng.uniform(-12, 12, 2000)], 1)
+    long_edges = np.array([[[-40.0, 30.0], [140.0, 90.0]], [[160.0, -80.0], [-60.0, -20.0]]])  # span many cells
+    segs = np.concatenate([np.stack([lower[:-1], lower[1:]], 1), np.stack([upper[:-1], upper[1:]], 1), long_edges])
+    pts = np.concatenate([np.stack([rng.uniform(-60, 160, 2000), rng.uniform(-12, 12, 2000)], 1),
+                          rng.uniform(-300, 300, (100, 2))])  # far points fall back to every segment
     assert len(pts) * len(segs) > geometry._BRUTE_FORCE_PAIRS
     fast = signed_distance_to_edges(pts, segs)  # above the dense threshold: cell pruning
     dense = np.concatenate([geometry._nearest_signed(pts[i:i + 100], segs) for i in range(0, len(pts), 100)])
     np.testing.assert_array_equal(fast, dense)
+    with_nan = signed_distance_to_edges(np.array([[np.nan, 0.0], [0.0, 0.0]]), EdgeIndex(segs))
+    assert np.isnan(with_nan[0]) and with_nan[1] == geometry._nearest_signed(np.zeros((1, 2)), segs)[0]
 
 
 def test_signed_distance_shapes_and_errors():

@@ -6,9 +6,10 @@ import pytest
 import shapely
 
 from magnified.geometry import box_corners, plan_headings
-from magnified.metrics import (METRIC_KEYS, Masked, ade_fde, aggregate, kinematic_infeasibility, offroad,
+from magnified.metrics import (METRIC_KEYS, Masked, ade_fde, aggregate, kinematic_flags, kinematic_infeasibility,
+                               offroad,
                                overlap_counts, route_progress, scene_metrics, score_plans, score_plans_against)
-from magnified.scene import FeatureKind, MapFeature, Roadgraph
+from magnified.scene import FeatureKind, Roadgraph
 from tests.fixtures import (DT, EGO_LENGTH, constant_velocity_plan, convex_polygon, ring_segments, lead_braking_scene, logged_plan,
                             scene_offroad_at, scene_with_overlap_at, straight_road_scene)
 
@@ -65,6 +66,14 @@ def test_offroad_matches_corner_containment_in_convex_areas():
         np.testing.assert_array_equal(flipped, strictly_in.any(-1))
 
 
+def test_non_finite_plan_steps_score_nothing():
+    ego = box_corners(np.array([[0.0, np.nan]]), 0.0, 0.0, 4.0, 2.0)  # (1, 2, 4, 2)
+    agents = box_corners(np.zeros((1, 2)), 0.0, 0.0, 4.0, 2.0)  # (1, 2, 4, 2)
+    assert overlap_counts(ego, agents, np.ones((1, 2), bool)).tolist() == [[1, 0]]
+    off, _ = offroad(ego, np.array([[[-10.0, -5.0], [10.0, -5.0]]]))
+    assert off.tolist() == [[False, False]]
+
+
 def test_offroad_without_road_edges_is_invalid():
     v = offroad(np.zeros((2, 3, 4, 2)), np.zeros((0, 2, 2)))
     assert v.value.shape == (2, 3) and not v.value.any() and not v.valid.any()
@@ -97,6 +106,19 @@ def test_flipping_every_road_edge_flips_offroad():
     costs_f = score_plans(dataclasses.replace(scene, roadgraph=Roadgraph(flipped)).in_ego_frame(),
                           logged_plan(scene)[None])
     assert costs_f.offroad.all()
+
+
+def test_invalid_steps_do_not_bend_the_last_valid_heading():
+    scene = straight_road_scene()
+    ego = scene.in_ego_frame()
+    plan = logged_plan(scene)
+    garbage = plan.copy()
+    garbage[40:] = 0.0  # e.g. unparsed waypoints left at zero
+    valid = np.arange(80) < 40
+    a = score_plans(ego, plan[None], plan_valid=valid[None])
+    b = score_plans(ego, garbage[None], plan_valid=valid[None])
+    np.testing.assert_allclose(a.heading[0, :40], b.heading[0, :40], atol=1e-12)
+    assert not b.offroad.any() and not b.overlap[0, 40:].any() and not b.valid[0, 40:].any()
 
 
 def test_lead_braking_log_is_clear_and_constant_velocity_hits_the_lead():
@@ -163,6 +185,25 @@ def test_kinematic_infeasibility_waymax_bounds():
     assert kinematic_infeasibility(straight[None], DT, initial_speed=[0.0]).value[0]
 
 
+def test_kinematics_of_upsampled_plans_use_the_written_rate():
+    # 2 Hz waypoints braking at 2.5 m/s^2 from 10 m/s to a stop, upsampled linearly to 10 Hz.
+    tw = np.minimum(np.arange(1, 17) * 0.5, 4.0)
+    xw = 10 * tw - 0.5 * 2.5 * tw**2
+    t10 = np.arange(1, 81) * DT
+    x10 = np.interp(t10, np.concatenate([[0.0], tw]), np.concatenate([[0.0], xw]))
+    plan = np.stack([x10, np.zeros(80)], -1)[None]
+    # At 10 Hz the speed jumps by 1.25 m/s at every waypoint: an apparent 12.5 m/s^2 spike.
+    assert kinematic_infeasibility(plan, DT, initial_speed=[10.0], window_steps=1).value[0]
+    assert not kinematic_infeasibility(plan, DT, initial_speed=[10.0], window_steps=5).value[0]
+    hard = np.stack([np.arange(1, 81) * DT * 10.0, np.zeros(80)], -1)[None]
+    hard[0, 40:] -= np.array([4.0, 0.0])  # waypoint 9 (steps 41-45) 4 m short: -16 then +16 m/s^2
+    flags, _ = kinematic_flags(hard, DT, initial_speed=[10.0], window_steps=5)
+    assert flags[0, 40:50].all() and not flags[0, :40].any() and not flags[0, 50:].any()
+    masked = np.ones((1, 80), bool)
+    masked[0, 38:] = False
+    assert not kinematic_flags(hard, DT, initial_speed=[10.0], window_steps=5, plan_valid=masked).value.any()
+
+
 def test_score_plans_against_masks_invalid_steps():
     xy = np.zeros((1, 5, 2))
     agents = box_corners(np.zeros((1, 5)), 0.0, 0.0, 4.0, 2.0)
@@ -217,7 +258,7 @@ def test_masked_unpacks():
 def test_logged_sdc_is_clear_in_every_synthetic_scene():
     from sim.synthetic import generate_scenes
 
-    for scene in generate_scenes(num_scenes=8, seed=0):
+    for scene in generate_scenes(num_scenes=24, seed=0):
         ego = scene.in_ego_frame()
         t0 = ego.current_time_index
         future = ego.sdc_xy[t0 + 1:]

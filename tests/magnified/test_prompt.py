@@ -37,8 +37,8 @@ GOLDEN_COMPACT = (
     "Answer in en: Assume I am at the coordinate 0,0.The high-level behavior attention is: go follow route:"
     "9.0, 0.0 and 19.0, 0.0 and 31.0, -0.1 and 44.0, -0.1. "
     "The past trajectory under vehicle coordinate is: -7.6, 0.0 and -4.0, 0.0 and 0.0, 0.0. "
-    "The past ego velocity under vehicle coordinate is: 7.0, 0.0 and 7.6, 0.0 and 8.3, 0.0. "
-    "The past ego acceleration under vehicle coordinate is: 1.4, 0.0 and 1.4, 0.0. "
+    "The past ego velocity under vehicle coordinate is: 8.3, 0.0. "
+    "The past ego acceleration under vehicle coordinate is: 1.4, 0.0. "
     "Other agent current locations under vehicle coordinate is: -12.0, 3.7 and 20.0, 0.0. "
     "What is my future trajectory in next 8 seconds under vehicle coordinate?")
 
@@ -86,7 +86,8 @@ def test_content_counts_and_agent_order():
     assert content.past_valid.tolist() == [False] + [True] * 11
     assert content.past_acceleration_valid.tolist() == [False, False] + [True] * 10
     np.testing.assert_allclose(content.past_xy[-1], 0.0, atol=1e-9)  # the current position is the origin
-    np.testing.assert_allclose(content.past_acceleration[3:, 0], 1.36, atol=1e-3)  # [2]: the fixture's one-sided first velocity
+    # From [3] on: the fixture's first velocity (index 0) is a one-sided difference.
+    np.testing.assert_allclose(content.past_acceleration[3:, 0], 1.36, atol=1e-3)
 
 
 def test_no_agents_and_no_route_write_none():
@@ -130,4 +131,4 @@ def test_default_compact_prompt_stays_under_300_tokens():
     n_default = len(tok.encode(build_prompt(scene, default)).ids)
     n_paper = len(tok.encode(build_prompt(scene, dataclasses.replace(default, style="paper"))).ids)
     assert n_default <= 300
-    assert n_paper >= n_default
+    assert n_paper > n_default + 30  # compact states velocity and acceleration once, not 5 times

@@ -1,0 +1,111 @@
+"""`python -m sim.make_scenes`: write WOMD Scenario TFRecord shards from a scene source (synthetic or highway-env).
+
+With no arguments it writes the default train split (data.train_dir, data.num_train_scenes, data.seed) and
+eval split (data.eval_dir, data.num_eval_scenes, data.seed + 1_000_003). The same seed gives identical bytes.
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import re
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Iterator
+
+from tqdm import tqdm
+
+from magnified.config import ConfigError, add_config_args, config_from_args
+from magnified.scene import Scene
+from sim.womd import write_scenes
+
+EVAL_SEED_OFFSET = 1_000_003
+SHARD_NAME = "scenes.tfrecord-{:05d}-of-{:05d}"
+_SHARD_RE = re.compile(r"scenes\.tfrecord-\d{5}-of-\d{5}$")
+
+
+def _synthetic(num_scenes: int, seed: int, env_id: str) -> Iterator[Scene]:
+    from sim.synthetic import generate_scenes
+    return generate_scenes(num_scenes, seed)
+
+
+def _highway(num_scenes: int, seed: int, env_id: str) -> Iterator[Scene]:
+    from sim.highway import record_scenes  # imported lazily: highway-env is heavy
+    return record_scenes(env_id, num_scenes, seed)
+
+
+SCENE_SOURCES: dict[str, Callable[[int, int, str], Iterator[Scene]]] = {"synthetic": _synthetic, "highway": _highway}
+
+
+def shard_paths(out_dir: str | Path, num_scenes: int, scenes_per_shard: int) -> list[Path]:
+    """DIR/scenes.tfrecord-0000k-of-0000K for ceil(num_scenes / scenes_per_shard) shards."""
+    if scenes_per_shard < 1:
+        raise ConfigError(f"scenes_per_shard must be >= 1, got {scenes_per_shard}")
+    num = max(1, -(-num_scenes // scenes_per_shard))
+    return [Path(out_dir) / SHARD_NAME.format(k, num) for k in range(num)]
+
+
+def write_split(out_dir: str | Path, scenes: Iterator[Scene], num_scenes: int, scenes_per_shard: int,
+                desc: str = "scenes") -> list[Path]:
+    """Write num_scenes scenes into shards under out_dir (replacing older shards there); returns the paths."""
+    paths = shard_paths(out_dir, num_scenes, scenes_per_shard)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    for old in out.iterdir():  # shards of an earlier run with another shard count would mix into globs
+        if _SHARD_RE.match(old.name) and old not in paths:
+            old.unlink()
+    stream = iter(tqdm(scenes, total=num_scenes, desc=desc, unit="scene", file=sys.stderr, mininterval=0.5))
+    for k, path in enumerate(paths):
+        count = min(scenes_per_shard, num_scenes - k * scenes_per_shard)
+        offsets = write_scenes(path, itertools.islice(stream, count))
+        if len(offsets) != count:
+            raise RuntimeError(f"{path}: the scene source ended after {k * scenes_per_shard + len(offsets)} "
+                               f"of {num_scenes} scenes")
+    return paths
+
+
+def make_split(source: str, out_dir: str | Path, num_scenes: int, seed: int, scenes_per_shard: int,
+               env_id: str = "highway-v0") -> str:
+    """Generate and write one split; returns its summary line."""
+    if source not in SCENE_SOURCES:
+        raise ConfigError(f"unknown scene source {source!r} (make_scenes knows: {', '.join(SCENE_SOURCES)})")
+    if num_scenes < 1:
+        raise ConfigError(f"--num-scenes must be >= 1, got {num_scenes}")
+    start = time.perf_counter()
+    paths = write_split(out_dir, SCENE_SOURCES[source](num_scenes, seed, env_id), num_scenes, scenes_per_shard,
+                        desc=f"{source} -> {out_dir}")
+    took = time.perf_counter() - start
+    size = sum(p.stat().st_size for p in paths)
+    return (f"wrote {num_scenes} {source} scenes (seed {seed}) to {out_dir}: {len(paths)} shards, "
+            f"{size / 1e6:.1f} MB, {took:.1f} s ({num_scenes / max(took, 1e-9):.1f} scenes/s)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sim.make_scenes", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", help="output directory; without it the default train and eval splits are written")
+    parser.add_argument("--num-scenes", type=int, help="scenes to write (default: data.num_train_scenes)")
+    parser.add_argument("--seed", type=int, help="generator seed (default: data.seed)")
+    parser.add_argument("--source", choices=sorted(SCENE_SOURCES), help="scene source (default: data.source)")
+    parser.add_argument("--env", help="highway-env id for --source highway (default: data.highway_env)")
+    add_config_args(parser)
+    args = parser.parse_args(argv)
+    try:
+        data = config_from_args(args).data
+        source, env_id = args.source or data.source, args.env or data.highway_env
+        seed = data.seed if args.seed is None else args.seed
+        if args.out:
+            splits = [(args.out, args.num_scenes or data.num_train_scenes, seed)]
+        else:
+            splits = [(data.train_dir, args.num_scenes or data.num_train_scenes, seed),
+                      (data.eval_dir, data.num_eval_scenes, seed + EVAL_SEED_OFFSET)]
+        for out_dir, num, split_seed in splits:
+            print(make_split(source, out_dir, num, split_seed, data.scenes_per_shard, env_id), flush=True)
+    except ConfigError as e:
+        print(f"make_scenes: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
