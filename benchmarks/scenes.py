@@ -109,6 +109,32 @@ def main(argv: list[str] | None = None) -> None:
     print(json.dumps({"name": "scene_read_throughput_crc", "value": round(r["crc_mb_s"], 1), "unit": "MB/s",
                       "baseline": "raw read() of the same bytes", "baseline_value": round(r["raw_mb_s"], 1),
                       "ratio": round(r["crc_mb_s"] / r["raw_mb_s"], 4)}))
+    bench_generator()
+
+
+def bench_generator(num_scenes: int = 60, seed: int = 0) -> dict:
+    """Synthetic generator scenes/s (sim.synthetic.generate_scenes, checks and retries included), against
+    encoding and writing the same scenes as a Scenario TFRecord shard (sim.womd.write_scenes)."""
+    from sim.synthetic import generate_scenes
+
+    next(iter(generate_scenes(1, seed + 1)))  # warm imports and caches outside the timing
+    start = time.perf_counter()
+    scenes = list(generate_scenes(num_scenes, seed))
+    t_gen = time.perf_counter() - start
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        write_scenes(Path(tmp) / "scenes.tfrecord-00000-of-00001", scenes)
+        t_write = time.perf_counter() - start
+        size = (Path(tmp) / "scenes.tfrecord-00000-of-00001").stat().st_size
+    gen, write = num_scenes / t_gen, num_scenes / t_write
+    print(f"generator: {num_scenes} scenes in {t_gen:.2f} s = {gen:.1f} scenes/s "
+          f"({gen * 9.1:.0f} x real time of 9.1 s logs), {size / num_scenes / 1e3:.0f} kB per scene")
+    print(f"encode + write of the same scenes: {write:.1f} scenes/s; generate / write = {gen / write:.2f}")
+    result = {"name": "synthetic_generator_scenes_per_s", "value": round(gen, 1), "unit": "scenes/s",
+              "baseline": "encode + write (sim.womd.write_scenes) of the same scenes", "baseline_value": round(write, 1),
+              "ratio": round(gen / write, 3)}
+    print(json.dumps(result))
+    return result
 
 
 if __name__ == "__main__":

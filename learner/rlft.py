@@ -144,7 +144,8 @@ class RLFTWorker:
             bar.set_postfix(loss=f"{stats['total']:.3f}", kl=f"{stats['kl_per_token']:.4f}", v=self.version,
                             actors=len(self.actors_seen))
         bar.close()
-        self.save()
+        if self.step % self.cfg.rl.ckpt_every:  # the last step's checkpoint is not written yet
+            self.save()
         log.info("trained %d steps in %.0f s on %d rollouts from %d actors", self.step, time.monotonic() - started,
                  self.rollouts_seen, len(self.actors_seen))
 

@@ -135,15 +135,12 @@ def access_control(cfg) -> dict | None:
 
     Only `learner_user` may serve or announce weights or hold the learner token; only `actor_users` (default:
     every other user in the file) may put rollouts. Sessions without valid credentials cannot connect at all.
-    learner_user / actor_users / access_control are read from cfg when it has them (defaults otherwise).
     """
-    if not getattr(cfg, "access_control", bool(cfg.credentials_file)):
+    if not cfg.credentials_file or not cfg.access_control:
         return None
-    if not cfg.credentials_file:
-        raise TransportError("transport access control needs transport.credentials_file (user:password lines)")
     users = _usernames(cfg.credentials_file)
-    learner = getattr(cfg, "learner_user", "") or "learner"
-    actors = list(getattr(cfg, "actor_users", None) or [u for u in users if u != learner])
+    learner = cfg.learner_user or "learner"
+    actors = list(cfg.actor_users or [u for u in users if u != learner])
     not_learner = [u for u in users if u != learner]
     not_actor = [u for u in not_learner if u not in actors]
     rules = [{"id": "learner-only", "permission": "deny", "flows": ["ingress"],

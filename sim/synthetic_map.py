@@ -110,22 +110,27 @@ class Path:
         return float(np.interp(u, st, self.s))
 
     def project(self, pts: np.ndarray, stride: int = 8) -> tuple[np.ndarray, np.ndarray]:
-        """Arclength (N,) [m] of each point's foot on the path and its signed offset (N,) [m], left +."""
+        """Arclength (N,) [m] of each point's foot on the path and its signed offset (N,) [m], left +.
+
+        Exact for the nearest segment within `stride` vertices of the nearest every-`stride`-th vertex.
+        """
         k = len(self.xy)
-        coarse = np.arange(0, k, stride)
-        d2 = ((pts[:, None, :] - self.xy[coarse][None]) ** 2).sum(-1)  # (N, Kc)
-        k0 = coarse[d2.argmin(1)]  # (N,)
-        seg = np.clip(k0[:, None] + np.arange(-stride, stride)[None], 0, k - 2)  # (N, 2*stride)
-        a, b = self.xy[seg], self.xy[seg + 1]  # (N, C, 2)
-        ab, ap = b - a, pts[:, None, :] - a  # (N, C, 2)
-        t = np.clip((ap * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)  # (N, C)
-        r = ap - t[..., None] * ab
-        j = (r * r).sum(-1).argmin(1)  # (N,)
+        px, py = pts[:, 0], pts[:, 1]
+        cx, cy = self.xy[::stride, 0], self.xy[::stride, 1]
+        d2 = (px[:, None] - cx[None]) ** 2 + (py[:, None] - cy[None]) ** 2  # (N, Kc)
+        k0 = d2.argmin(1) * stride  # (N,)
+        seg = np.clip(k0[:, None] + np.arange(-stride, stride)[None], 0, k - 2)  # (N, 2*stride) segment starts
+        ax, ay = self.xy[seg, 0], self.xy[seg, 1]
+        abx, aby = self.xy[seg + 1, 0] - ax, self.xy[seg + 1, 1] - ay
+        apx, apy = px[:, None] - ax, py[:, None] - ay
+        t = np.clip((apx * abx + apy * aby) / np.maximum(abx * abx + aby * aby, 1e-12), 0.0, 1.0)  # (N, C)
+        rx, ry = apx - t * abx, apy - t * aby
+        j = (rx * rx + ry * ry).argmin(1)  # (N,)
         rows = np.arange(len(pts))
         sg, tt = seg[rows, j], t[rows, j]
         s = self.s[sg] + tt * (self.s[sg + 1] - self.s[sg])
-        cross = ab[rows, j, 0] * ap[rows, j, 1] - ab[rows, j, 1] * ap[rows, j, 0]
-        return s, np.where(cross >= 0, 1.0, -1.0) * np.hypot(r[rows, j, 0], r[rows, j, 1])
+        cross = abx[rows, j] * apy[rows, j] - aby[rows, j] * apx[rows, j]
+        return s, np.where(cross >= 0, 1.0, -1.0) * np.hypot(rx[rows, j], ry[rows, j])
 
 
 def concat_paths(parts: list[np.ndarray]) -> tuple[Path, list[float]]:
@@ -577,16 +582,13 @@ def build_intersection(n_lanes: tuple[int, int], lane_w: float, park_w: float, c
                 movements.append(Movement(a, turn, k, in_ids[a][k], cid, out_ids[b][kb], b, path,
                                           s_stop, starts[1], starts[2]))
     # Two connectors conflict when they come close and start from different arms.
-    conflicts: set[frozenset] = set()
     cids = list(conn_xy)
-    arm_of = {c: a for a in range(4) for c in conn_of_arm[a]}
-    for i, ci in enumerate(cids):
-        for cj in cids[i + 1:]:
-            if arm_of[ci] == arm_of[cj]:
-                continue
-            d2 = ((conn_xy[ci][:, None] - conn_xy[cj][None]) ** 2).sum(-1)
-            if d2.min() < CONFLICT_M ** 2:
-                conflicts.add(frozenset((ci, cj)))
+    pts = np.concatenate([conn_xy[c][::2] for c in cids] + [conn_xy[c][-1:] for c in cids])  # (P, 2)
+    owner = np.concatenate([np.full(len(conn_xy[c][::2]), i) for i, c in enumerate(cids)] + [np.arange(len(cids))])
+    arm = np.array([m.arm for m in movements])[owner]
+    near = (((pts[:, None] - pts[None]) ** 2).sum(-1) < CONFLICT_M ** 2) & (arm[:, None] != arm[None])  # (P, P)
+    pi, pj = np.nonzero(near)
+    conflicts = {frozenset((cids[a], cids[b])) for a, b in set(zip(owner[pi].tolist(), owner[pj].tolist()))}
 
     # Road lines.
     for a in range(4):

@@ -184,7 +184,7 @@ def _lead_brake(sc: RoadScene) -> None:
     v = sc.v_sdc * _u(rng, 0.85, 1.05)
     u = sc.sdc_u + sc.v_sdc * _u(rng, 1.4, 2.2) + _u(rng, 8, 14)
     to = 0.0 if rng.random() < 0.5 else v * _u(rng, 0.1, 0.5)
-    sc.vehicle(sc.sdc_lane, u, v, v, role="lead", brake_at=int(rng.integers(12, 45)), brake_decel=_u(rng, 3.0, 6.0),
+    sc.vehicle(sc.sdc_lane, u, v, v, role="lead", brake_at=int(rng.integers(4, 45)), brake_decel=_u(rng, 3.0, 6.0),
                brake_to=to)
     sc.exclude(sc.sdc_lane, sc.sdc_u - 12 - sc.v_sdc, u + 1.5 * v + 15)
 
@@ -326,8 +326,9 @@ def _fill_road(sc: RoadScene) -> None:
         occupancy = _u(rng, 0.3, 0.9)
         while u < hi:
             size = vehicle_size(rng, truck_p=0.03)
-            if rng.random() < occupancy:
-                path = rm.offset_path(d - direction * _u(rng, 0.0, 0.15), u - 5.0 * direction, u + 5.0 * direction)
+            if rng.random() < occupancy:  # u is the rear of the slot
+                c = u + size[0] / 2
+                path = rm.offset_path(d - direction * _u(rng, 0.0, 0.15), c - 5.0 * direction, c + 5.0 * direction)
                 sc.plans.append(Plan(ObjectType.VEHICLE, size, path, 5.0, mode="static", order=FIRST))
             u += size[0] + _u(rng, 1.0, 8.0)
     for _ in range(int(rng.poisson(2.0)) if rm.sidewalks else 0):
@@ -355,7 +356,7 @@ def road_draft(rng: np.random.Generator, layout: str) -> Draft:
     v_des = min(27.0, spec.speed_mps * _u(rng, 0.8, 1.05))
     v_init = v_des * _u(rng, 0.5, 1.0)
     sdc_u = _u(rng, 70.0, 100.0)
-    horizon = v_des * 9.1 + 70.0
+    horizon = 70.0 + 5.0 * v_des  # background traffic is spawned this far ahead of the SDC [m]
     lane = f"fwd{int(rng.integers(spec.n_fwd))}"
     if layout == "merge":
         if name == "ramp_merge":
@@ -368,7 +369,7 @@ def road_draft(rng: np.random.Generator, layout: str) -> Draft:
                                                        float(round(_u(rng, 60.0, 150.0))), float(round(_u(rng, 50.0, 80.0)))))
     if name == "ped_crossing":
         spec = dataclasses.replace(spec, crosswalk_u=sdc_u + max(v_init, 4.0) * _u(rng, 3.0, 5.0) + 12.0)
-    total = sdc_u + horizon + 60.0
+    total = sdc_u + v_des * 9.1 + 130.0
     if spec.ramp is not None:
         total = max(total, spec.ramp.u_taper1 + 60.0)
     spec = dataclasses.replace(spec, pieces=_plan_pieces(rng, layout, spec, sdc_u + v_init * _u(rng, 0.0, 4.0), total))
@@ -518,7 +519,7 @@ def _junction_extras(rng: np.random.Generator, im: IntersectionMap, plans: list[
                     size = vehicle_size(rng, 0.03)
                     if rng.random() < 0.5:
                         direction = -e if side > 0 else e
-                        c = r * e + y * n
+                        c = (r + size[0] / 2) * e + y * n
                         path = Path.from_xy(np.stack([c - 5 * direction, c + 5 * direction]))
                         plans.append(Plan(ObjectType.VEHICLE, size, path, 5.0, mode="static", order=FIRST))
                     r += size[0] + _u(rng, 1.0, 10.0)
