@@ -76,7 +76,8 @@ def make_split(source: str, out_dir: str | Path, num_scenes: int, seed: int, sce
                         desc=f"{source} -> {out_dir}")
     took = time.perf_counter() - start
     size = sum(p.stat().st_size for p in paths)
-    return (f"wrote {num_scenes} {source} scenes (seed {seed}) to {out_dir}: {len(paths)} shards, "
+    shards = f"{len(paths)} shard{'s' if len(paths) != 1 else ''}"
+    return (f"wrote {num_scenes} {source} scenes (seed {seed}) to {out_dir}: {shards}, "
             f"{size / 1e6:.1f} MB, {took:.1f} s ({num_scenes / max(took, 1e-9):.1f} scenes/s)")
 
 
@@ -94,10 +95,11 @@ def main(argv: list[str] | None = None) -> int:
         data = config_from_args(args).data
         source, env_id = args.source or data.source, args.env or data.highway_env
         seed = data.seed if args.seed is None else args.seed
+        num = data.num_train_scenes if args.num_scenes is None else args.num_scenes
         if args.out:
-            splits = [(args.out, args.num_scenes or data.num_train_scenes, seed)]
+            splits = [(args.out, num, seed)]
         else:
-            splits = [(data.train_dir, args.num_scenes or data.num_train_scenes, seed),
+            splits = [(data.train_dir, num, seed),
                       (data.eval_dir, data.num_eval_scenes, seed + EVAL_SEED_OFFSET)]
         for out_dir, num, split_seed in splits:
             print(make_split(source, out_dir, num, split_seed, data.scenes_per_shard, env_id), flush=True)

@@ -12,16 +12,18 @@ from typing import Callable, Iterator
 import numpy as np
 
 from magnified.scene import Frame, MapFeature, Roadgraph, Scene, Tracks, TrafficLights, wrap_angle
-from sim.synthetic_situations import Draft, intersection_draft, road_draft
-from sim.synthetic_traffic import (DT, NUM_STEPS, SDC_CLEARANCE_M, SDC_EDGE_MARGIN_M, agent_corners, overlap_matrix,
-                                   sdc_on_road, sdc_overlaps, simulate)
+from sim.synthetic_intersection import intersection_draft
+from sim.synthetic_situations import road_draft
+from sim.synthetic_traffic import (DT, NUM_STEPS, SDC_CLEARANCE_M, SDC_EDGE_MARGIN_M, Draft, agent_corners,
+                                   overlap_matrix, sdc_on_road, sdc_overlaps, simulate)
 
 CURRENT_TIME_INDEX = 10
 MAX_ATTEMPTS = 40
 MAX_PREDICT = 4  # other agents listed in tracks_to_predict, besides the SDC
 WORLD_OFFSET_M = 2000.0  # scenes are placed at a random pose within this distance of the world origin [m]
 
-__all__ = ["LAYOUTS", "SDC_CLEARANCE_M", "SDC_EDGE_MARGIN_M", "generate_scene", "generate_scenes", "register_layout"]
+__all__ = ["LAYOUTS", "SDC_CLEARANCE_M", "SDC_EDGE_MARGIN_M", "generate_scene", "generate_scenes", "layout_of",
+           "register_layout"]
 
 LAYOUTS: dict[str, Callable[[np.random.Generator], Draft]] = {}
 

@@ -1,4 +1,4 @@
-"""Synthetic scene drafts: per layout, a map plus the SDC's situation (braking lead, cut-in, merge, ...) and traffic."""
+"""Synthetic road scenes: straight, curved and merging roads with the SDC in a situation (braking lead, cut-in, ...)."""
 from __future__ import annotations
 
 import dataclasses
@@ -8,57 +8,10 @@ from typing import Callable
 
 import numpy as np
 
-from magnified.scene import MapFeature, ObjectType, TrafficLights
-from sim.synthetic_map import (IntersectionMap, Path, RampSpec, RoadMap, RoadSpec, arm_axes, build_intersection,
-                               build_road, densify)
-from sim.synthetic_traffic import DT, NUM_STEPS, Driver, Plan
-
-FIRST = -1e9  # simulation order of agents that react to no one (parked cars, pedestrians)
-
-
-@dataclass
-class Draft:
-    """A scene before simulation: map features, edge segments (S, 2, 2), plans (plans[sdc] is the SDC),
-    junction conflicts between connector ids, and optional signal states."""
-
-    layout: str
-    situation: str
-    features: tuple[MapFeature, ...]
-    edges: np.ndarray
-    plans: list[Plan]
-    sdc: int
-    conflicts: set = field(default_factory=set)
-    lights: TrafficLights | None = None
-
-
-def _u(rng: np.random.Generator, lo: float, hi: float) -> float:
-    return float(rng.uniform(lo, hi))
-
-
-def vehicle_size(rng: np.random.Generator, truck_p: float = 0.1) -> tuple[float, float, float]:
-    if rng.random() < truck_p:
-        return (_u(rng, 7.0, 12.0), _u(rng, 2.4, 2.6), _u(rng, 3.0, 4.0))
-    return (_u(rng, 4.2, 5.2), _u(rng, 1.8, 2.05), _u(rng, 1.45, 1.8))
-
-
-def sdc_size(rng: np.random.Generator) -> tuple[float, float, float]:
-    return (_u(rng, 4.8, 5.2), _u(rng, 2.0, 2.1), 1.75)
-
-
-def ped_size(rng: np.random.Generator) -> tuple[float, float, float]:
-    return (_u(rng, 0.7, 0.9), _u(rng, 0.7, 0.9), _u(rng, 1.5, 1.9))
-
-
-def cyclist_size(rng: np.random.Generator) -> tuple[float, float, float]:
-    return (_u(rng, 1.7, 1.9), _u(rng, 0.7, 0.9), 1.7)
-
-
-def driver(rng: np.random.Generator, sdc: bool = False) -> Driver:
-    if sdc:
-        return Driver(a_max=_u(rng, 1.5, 2.5), b=2.5, b_max=8.0, headway=_u(rng, 1.3, 1.8), s0=_u(rng, 2.5, 4.0),
-                      a_lat=_u(rng, 2.0, 2.8), anticipation=20)
-    return Driver(a_max=_u(rng, 1.2, 2.2), b=_u(rng, 1.8, 3.0), b_max=8.0, headway=_u(rng, 1.0, 1.8),
-                  s0=_u(rng, 2.0, 3.5), a_lat=_u(rng, 2.0, 3.0))
+from magnified.scene import ObjectType
+from sim.synthetic_map import Path, RampSpec, RoadMap, RoadSpec, build_road, densify
+from sim.synthetic_traffic import (DT, FIRST, Draft, Driver, Plan, _u, cyclist_size, driver, ped_size, sdc_size,
+                                   vehicle_size)
 
 
 # ----------------------------------------------------------------------------- reference-line roads
@@ -359,7 +312,8 @@ def road_draft(rng: np.random.Generator, layout: str) -> Draft:
     horizon = 70.0 + 5.0 * v_des  # background traffic is spawned this far ahead of the SDC [m]
     lane = f"fwd{int(rng.integers(spec.n_fwd))}"
     if layout == "merge":
-        if name == "ramp_merge":
+        if name == "ramp_merge":  # slower on the ramp, speeding up along the acceleration lane
+            v_init = min(v_init, _u(rng, 11.0, 18.0))
             lane, u_gore = "ramp", sdc_u + v_init * _u(rng, 0.3, 2.5)
         else:
             u_gore = sdc_u + _u(rng, -40.0, 80.0)
@@ -384,175 +338,3 @@ def road_draft(rng: np.random.Generator, layout: str) -> Draft:
     sc.exclude(lane, sdc_u - size[0] - 8.0, sdc_u + size[0] + 8.0)
     _fill_road(sc)
     return Draft(layout, name, rm.features, rm.edges, sc.plans, 0)
-
-
-# ----------------------------------------------------------------------------- intersections
-
-GO, CAUTION, STOP = 6, 5, 4  # WOMD TrafficSignalState
-
-
-def _signal_states(rng: np.random.Generator) -> tuple[str, np.ndarray]:
-    """A signal pattern and per-road (2, T) states: road 0 carries the SDC's arm."""
-    t = np.arange(NUM_STEPS)
-    pattern = ("red_to_green", "green", "green_to_red")[int(rng.choice(3, p=[0.5, 0.25, 0.25]))]
-    st = np.full((2, NUM_STEPS), STOP, np.int8)
-    if pattern == "red_to_green":
-        tg = int(rng.integers(15, 60))
-        st[0] = np.where(t < tg, STOP, GO)
-        st[1] = np.where(t < tg - 50, GO, np.where(t < tg - 20, CAUTION, STOP))
-    elif pattern == "green":
-        st[0] = GO
-    else:
-        ty = int(rng.integers(25, 60))
-        st[0] = np.where(t < ty, GO, np.where(t < ty + 30, CAUTION, STOP))
-        st[1] = np.where(t < ty + 50, STOP, GO)
-    return pattern, st
-
-
-def _approach(rng: np.random.Generator, stopping: bool, speed: float, d_lo: float, d_hi: float) -> tuple[float, float]:
-    """(distance of the front to the stop line [m], speed [m/s]) of an approaching vehicle."""
-    d = _u(rng, d_lo, d_hi)
-    v = speed * _u(rng, 0.6, 1.0)
-    if stopping:
-        v = min(v, math.sqrt(2.0 * 1.8 * max(d - 4.0, 0.0)))
-    return d, v
-
-
-def intersection_draft(rng: np.random.Generator, layout: str = "intersection") -> Draft:
-    """A 4-way intersection under all-way stop signs or signals; the SDC comes in on arm 0."""
-    control = "signal" if rng.random() < 0.6 else "stop"
-    n_lanes = (int(rng.integers(1, 3)), int(rng.integers(1, 3)))
-    im = build_intersection(n_lanes, _u(rng, 3.2, 3.7), 2.4 if rng.random() < 0.35 else 0.0, _u(rng, 5.0, 10.0),
-                            140.0, (_u(rng, 10.0, 15.0), _u(rng, 9.0, 14.0)), control, rng.random() < 0.8)
-    pattern, states = _signal_states(rng) if control == "signal" else ("stop", None)
-    turn = ("straight", "left", "right")[int(rng.choice(3, p=[0.45, 0.3, 0.25]))]
-    sdc_moves = [m for m in im.movements if m.arm == 0 and m.turn == turn]
-    move = sdc_moves[int(rng.integers(len(sdc_moves)))]
-    plans: list[Plan] = []
-
-    def add(m, dist: float, v: float, size, drv: Driver, role: str = "", sensor: float = 80.0) -> Plan:
-        """A vehicle on movement m with its front `dist` [m] before the stop line."""
-        red = None if states is None else states[m.arm % 2] != GO
-        s0 = m.s_stop - dist - size[0] / 2
-        p = Plan(ObjectType.VEHICLE, size, m.path, s0, v, im.speed_mps[m.arm] * _u(rng, 0.9, 1.05),
-                 tags=frozenset({m.in_lane, m.connector, m.out_lane}), order=m.s_in - s0, driver=drv,
-                 control=control, stop_line_s=m.s_stop, red=red, junction=(m.s_in, m.s_out), connector=m.connector,
-                 role=role, sensor_range_m=sensor)
-        plans.append(p)
-        return p
-
-    def lane_moves(arm: int, k: int):
-        return [m for m in im.movements if m.arm == arm and m.lane_index == k]
-
-    def queue(arm: int, k: int, stopping: bool, first_dist: float, count: int, skip=None) -> float:
-        """`count` vehicles on incoming lane (arm, k) from first_dist [m] back; returns the rear's distance."""
-        dist = first_dist
-        for _ in range(count):
-            opts = lane_moves(arm, k)
-            m = opts[int(rng.integers(len(opts)))]
-            size = vehicle_size(rng, 0.06)
-            v = 0.0 if stopping and dist < 12.0 else (_approach(rng, stopping, im.speed_mps[arm], dist, dist)[1])
-            add(m, dist, v, size, driver(rng))
-            dist += size[0] + _u(rng, 2.0, 3.5) + v * _u(rng, 1.0, 2.5)
-        return dist
-
-    # The SDC, possibly behind a queue.
-    red0 = states is not None and states[0, 0] != GO
-    stop_first = control == "stop" or red0
-    size = sdc_size(rng)
-    if stop_first and rng.random() < 0.5:
-        ahead = int(rng.integers(0, 3))
-        rear = queue(0, move.lane_index, True, _u(rng, 1.5, 3.0), ahead)
-        dist, v = rear + _u(rng, 0.5, 1.5) + (0.0 if ahead else _u(rng, 1.0, 2.0)), 0.0
-    else:
-        dist, v = _approach(rng, stop_first, im.speed_mps[0], 10.0, 55.0)
-        if pattern == "green":
-            queue(0, move.lane_index, False, max(1.0, dist - _u(rng, 25, 45)), int(rng.random() < 0.5))
-    sdc = add(move, dist, v, size, driver(rng, sdc=True), role="sdc")
-    sdc.v_des = min(sdc.v_des, 14.0)
-    sdc_index = len(plans) - 1
-    queue(0, move.lane_index, False, dist + size[0] + _u(rng, 8, 25), int(rng.integers(0, 3)))
-    # Other approaches.
-    for arm in range(4):
-        for k in range(im.n_lanes[arm]):
-            if arm == 0 and k == move.lane_index:
-                continue
-            stopping = control == "stop" or (states is not None and states[arm % 2, 0] != GO)
-            if rng.random() < 0.75:
-                first = _u(rng, 1.5, 4.0) if stopping and rng.random() < 0.5 else _u(rng, 8.0, 60.0)
-                queue(arm, k, stopping, first, int(rng.integers(1, 3)))
-        for k, path in enumerate(im.out_paths[arm]):
-            if rng.random() < 0.4:
-                size = vehicle_size(rng, 0.06)
-                s0 = _u(rng, 8.0, 50.0)
-                v = im.speed_mps[arm] * _u(rng, 0.6, 1.0)
-                plans.append(Plan(ObjectType.VEHICLE, size, path, s0, v, v, tags=frozenset({im.out_lanes[arm][k]}),
-                                  order=-1000.0 - s0, driver=driver(rng)))
-    if rng.random() < 0.35:  # a cyclist keeping to the right of an approach, slowing the cars behind it
-        arm = int(rng.integers(4))
-        opts = [m for m in im.movements if m.arm == arm and m.lane_index == im.n_lanes[arm] - 1 and m.turn != "left"
-                and not (arm == 0 and m.lane_index == move.lane_index)]
-        if opts:
-            m = opts[int(rng.integers(len(opts)))]
-            bike = add(m, _u(rng, 15.0, 60.0), _u(rng, 3.0, 6.0), cyclist_size(rng),
-                       Driver(a_max=1.0, b=2.0, b_max=5.0, headway=1.0, s0=1.5, a_lat=1.5))
-            bike.object_type, bike.v_des = ObjectType.CYCLIST, _u(rng, 3.5, 6.0)
-    _junction_extras(rng, im, plans)
-    lights = None
-    if states is not None:
-        lights = _lights(im, states)
-    return Draft(layout, f"{control}_{pattern}_{turn}" if control == "signal" else f"stop_{turn}",
-                 im.features, im.edges, plans, sdc_index, im.conflicts, lights)
-
-
-def _junction_extras(rng: np.random.Generator, im: IntersectionMap, plans: list[Plan]) -> None:
-    """Parked cars on the arms' parking lanes and pedestrians on sidewalks and crosswalks."""
-    w, big = im.lane_w, im.arm_length
-    for arm in range(4):
-        e, n = arm_axes(arm)
-        lanes = frozenset(im.in_lanes[arm] + im.out_lanes[arm])
-        if im.park_w > 0:
-            for side in (1, -1):
-                y = side * (im.n_lanes[arm] * w + 0.5 * im.park_w)
-                r = im.junction_r[arm] + 12.0 + _u(rng, 0, 8)
-                while r < big - 10:
-                    size = vehicle_size(rng, 0.03)
-                    if rng.random() < 0.5:
-                        direction = -e if side > 0 else e
-                        c = (r + size[0] / 2) * e + y * n
-                        path = Path.from_xy(np.stack([c - 5 * direction, c + 5 * direction]))
-                        plans.append(Plan(ObjectType.VEHICLE, size, path, 5.0, mode="static", order=FIRST))
-                    r += size[0] + _u(rng, 1.0, 10.0)
-        side_y = im.half_width[arm] + 2.5
-        if im.crosswalk_r[arm] and rng.random() < 0.5:
-            r = im.crosswalk_r[arm]
-            sgn = 1 if rng.random() < 0.5 else -1
-            a, b = r * e - sgn * side_y * n, r * e + sgn * side_y * n
-            plans.append(Plan(ObjectType.PEDESTRIAN, ped_size(rng), Path.from_xy(densify(np.stack([a, b]), 1.0)),
-                              0.0, 0.0, _u(rng, 1.0, 1.6), mode="walk", tags=lanes, order=FIRST,
-                              walk_start=int(rng.integers(0, 60)), role="ped", sensor_range_m=60.0))
-        for _ in range(int(rng.poisson(0.6))):
-            sgn = 1 if rng.random() < 0.5 else -1
-            r0 = _u(rng, im.junction_r[arm] + 6.0, big - 40.0)
-            r1 = r0 + (1 if rng.random() < 0.5 else -1) * _u(rng, 10, 30)
-            r1 = max(r1, im.junction_r[arm] + 6.0)
-            y = sgn * (side_y + _u(rng, -0.7, 0.7))
-            walking = rng.random() < 0.8
-            path = Path.from_xy(densify(np.stack([r0 * e + y * n, r1 * e + y * n]), 1.0))
-            plans.append(Plan(ObjectType.PEDESTRIAN, ped_size(rng), path, 0.0, 0.0, _u(rng, 0.8, 1.6) if walking else 0.0,
-                              mode="walk" if walking else "static", order=FIRST, sensor_range_m=60.0))
-
-
-def _lights(im: IntersectionMap, states: np.ndarray) -> TrafficLights:
-    """Signal states on every connector, with the stop point on its incoming lane."""
-    lane_ids, stops, road = [], [], []
-    for m in im.movements:
-        e, n = arm_axes(m.arm)
-        lane_ids.append(m.connector)
-        xy, _ = m.path.at(np.array(m.s_stop))
-        stops.append(xy)
-        road.append(m.arm % 2)
-    t, num = NUM_STEPS, len(lane_ids)
-    return TrafficLights(lane_id=np.tile(np.array(lane_ids, np.int64), (t, 1)),
-                         state=states[np.array(road)].T.astype(np.int8).copy(),
-                         stop_xy=np.tile(np.array(stops), (t, 1, 1)), valid=np.ones((t, num), bool))

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from magnified.geometry import EdgeIndex, box_circles, box_corners, boxes_overlap, signed_distance_to_edges
-from magnified.scene import ObjectType
+from magnified.scene import MapFeature, ObjectType, TrafficLights
 from sim.synthetic_map import Path
 
 DT = 0.1  # [s] WOMD step
@@ -238,6 +238,56 @@ def simulate(plans: list[Plan], conflicts: set[frozenset] | None = None) -> tupl
         motions[i] = Motion(s, xy, heading)
         done.append((p, motions[i]))
     return motions, order  # type: ignore[return-value]
+
+
+# ----------------------------------------------------------------------------- drafts and samplers
+
+FIRST = -1e9  # simulation order of agents that react to no one (parked cars, pedestrians)
+
+
+@dataclass
+class Draft:
+    """A scene before simulation: map features, edge segments (S, 2, 2), plans (plans[sdc] is the SDC),
+    junction conflicts between connector ids, and optional signal states."""
+
+    layout: str
+    situation: str
+    features: tuple[MapFeature, ...]
+    edges: np.ndarray
+    plans: list[Plan]
+    sdc: int
+    conflicts: set = field(default_factory=set)
+    lights: TrafficLights | None = None
+
+
+def _u(rng: np.random.Generator, lo: float, hi: float) -> float:
+    return float(rng.uniform(lo, hi))
+
+
+def vehicle_size(rng: np.random.Generator, truck_p: float = 0.1) -> tuple[float, float, float]:
+    if rng.random() < truck_p:
+        return (_u(rng, 7.0, 12.0), _u(rng, 2.4, 2.6), _u(rng, 3.0, 4.0))
+    return (_u(rng, 4.2, 5.2), _u(rng, 1.8, 2.05), _u(rng, 1.45, 1.8))
+
+
+def sdc_size(rng: np.random.Generator) -> tuple[float, float, float]:
+    return (_u(rng, 4.8, 5.2), _u(rng, 2.0, 2.1), 1.75)
+
+
+def ped_size(rng: np.random.Generator) -> tuple[float, float, float]:
+    return (_u(rng, 0.7, 0.9), _u(rng, 0.7, 0.9), _u(rng, 1.5, 1.9))
+
+
+def cyclist_size(rng: np.random.Generator) -> tuple[float, float, float]:
+    return (_u(rng, 1.7, 1.9), _u(rng, 0.7, 0.9), 1.7)
+
+
+def driver(rng: np.random.Generator, sdc: bool = False) -> Driver:
+    if sdc:
+        return Driver(a_max=_u(rng, 1.5, 2.5), b=2.5, b_max=8.0, headway=_u(rng, 1.3, 1.8), s0=_u(rng, 2.5, 4.0),
+                      a_lat=_u(rng, 2.0, 2.8), anticipation=20)
+    return Driver(a_max=_u(rng, 1.2, 2.2), b=_u(rng, 1.8, 3.0), b_max=8.0, headway=_u(rng, 1.0, 1.8),
+                  s0=_u(rng, 2.0, 3.5), a_lat=_u(rng, 2.0, 3.0))
 
 
 # ----------------------------------------------------------------------------- checks

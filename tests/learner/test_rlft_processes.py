@@ -1,0 +1,180 @@
+"""Distributed RLFT with real processes over loopback Zenoh: learner + 2 actors, faults, restarts, junk."""
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+
+from magnified.archive import iter_archive
+from magnified.checkpoint import latest_checkpoint, read_state
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = str(ROOT / "configs" / "tiny.toml")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def env() -> dict:
+    e = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    e["PYTHONPATH"] = str(ROOT) + os.pathsep + e.get("PYTHONPATH", "")
+    return e
+
+
+def transport_args(port: int) -> list[str]:
+    ep = f'["tcp/127.0.0.1:{port}"]'
+    return ["--set", f"transport.listen={ep}", "--set", f"transport.connect={ep}"]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """Tiny scenes and a tiny SFT checkpoint, made once for the module."""
+    root = tmp_path_factory.mktemp("rlft")
+    for split, n, seed in (("train", 12, 1), ("eval", 4, 2)):
+        subprocess.run([sys.executable, "-m", "sim.make_scenes", "--config", TINY, "--out", str(root / split),
+                        "--num-scenes", str(n), "--seed", str(seed)], check=True, env=env(), cwd=ROOT,
+                       capture_output=True)
+    subprocess.run([sys.executable, "-m", "learner", "--stage", "sft", "--config", TINY, "--scenes",
+                    str(root / "train" / "*"), "--eval-scenes", str(root / "eval" / "*"), "--out", str(root / "sft"),
+                    "--max-steps", "2"], check=True, env=env(), cwd=ROOT, capture_output=True)
+    return root, latest_checkpoint(root / "sft")
+
+
+def start_learner(root, init, out, port, steps, *extra) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "learner", "--stage", "rlft", "--config", TINY, *transport_args(port),
+           "--init", str(init), "--out", str(out), "--max-steps", str(steps), *extra]
+    return subprocess.Popen(cmd, env=env(), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def start_actors(root, port, n=2, *extra) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "actors", "--n", str(n), "--config", TINY, *transport_args(port),
+           "--scenes", str(root / "train" / "*"), *extra]
+    return subprocess.Popen(cmd, env=env(), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def finish(proc: subprocess.Popen, timeout: float) -> str:
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+        pytest.fail(f"process did not finish in {timeout} s:\n{out[-4000:]}")
+    return out
+
+
+def stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        for child in psutil.Process(proc.pid).children(recursive=True):
+            child.kill()
+        proc.kill()
+        proc.communicate()
+
+
+def wait_for(predicate, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.2)
+    pytest.fail(f"timed out waiting for {what}")
+
+
+def test_learner_and_two_actors_train_and_archive(tiny_run, tmp_path):
+    root, init = tiny_run
+    port = free_port()
+    out = tmp_path / "rlft"
+    learner = start_learner(root, init, out, port, 6)
+    actors = start_actors(root, port)
+    try:
+        log = finish(learner, 240)
+        assert learner.returncode == 0, log[-3000:]
+        actors_log = finish(actors, 60)
+    finally:
+        stop(learner), stop(actors)
+    assert actors.returncode == 0, actors_log[-3000:]
+    assert "the learner says stop" in actors_log
+    rollouts = list(iter_archive(out / "rollouts"))
+    assert len(rollouts) >= 6 * 4  # 6 steps of batch 4 (tiny config)
+    assert len({r.actor_id for r in rollouts}) == 2, "trained on rollouts from both actors"
+    versions = [r.policy_version for r in rollouts]
+    assert max(versions) > min(versions) == 0, "the versions stamped in rollouts increase"
+    per_actor = {}
+    for r in rollouts:
+        assert r.policy_version >= per_actor.get(r.actor_id, 0), "one actor's versions never go backwards"
+        per_actor[r.actor_id] = r.policy_version
+    state = read_state(latest_checkpoint(out))
+    assert state["step"] == 6 and state["policy_version"] == 6
+    assert list((out / "tb").glob("events.out.tfevents.*")), "TensorBoard events written"
+
+
+def test_actor_kill_restart_learner_and_junk_messages(tiny_run, tmp_path):
+    """kill -9 one actor: training continues; kill -9 the learner, restart with --resume: the running
+    actors rejoin without a restart; junk on the rollouts topic is rejected and counted."""
+    root, init = tiny_run
+    port = free_port()
+    out = tmp_path / "rlft"
+    learner = start_learner(root, init, out, port, 1000, "--set", "rl.ckpt_every=2")
+    actors = start_actors(root, port, 2, "--set", "actor.connect_timeout_s=120")
+    try:
+        wait_for(lambda: latest_checkpoint(out) is not None, 180, "the first learner checkpoint")
+        children = [c for c in psutil.Process(actors.pid).children()
+                    if "resource_tracker" not in " ".join(c.cmdline())]
+        assert len(children) == 2
+        children[0].kill()  # kill -9 one actor
+        learner.send_signal(signal.SIGKILL)  # and the learner, mid-run
+        learner.communicate()
+        first = read_state(latest_checkpoint(out))
+        survivor = children[1]
+        assert survivor.is_running()
+
+        learner = start_learner(root, init, out, port, first["step"] + 12, "--set", "rl.ckpt_every=2", "--resume")
+        junk = subprocess.run([sys.executable, "-c", JUNK, str(port), "rlft"], env=env(), cwd=ROOT,
+                              capture_output=True, text=True, timeout=60)
+        assert junk.returncode == 0, junk.stderr
+        log = finish(learner, 240)
+        assert learner.returncode == 0, log[-3000:]
+        assert f"resuming from" in log and f"step {first['step']}" in log
+        rejected = json.loads(re.search(r"rejected messages: (\{.*\})", log).group(1).replace("'", '"'))
+        assert sum(rejected.values()) >= 10, rejected
+        finish(actors, 60)
+    finally:
+        stop(learner), stop(actors)
+    final = read_state(latest_checkpoint(out))
+    assert final["step"] == first["step"] + 12
+    assert final["policy_version"] >= first["policy_version"] + 8, "versions never go backwards"
+    after = [r for r in iter_archive(out / "rollouts") if r.policy_version > first["policy_version"]]
+    assert any(r.actor_id.endswith(f"-{survivor.pid}") for r in after), "the running actor rejoined"
+
+
+JUNK = r"""
+import os, sys, time, zenoh
+port, run = sys.argv[1], sys.argv[2]
+conf = zenoh.Config()
+conf.insert_json5("mode", '"peer"')
+conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
+conf.insert_json5("scouting/multicast/enabled", "false")
+with zenoh.open(conf) as s:
+    deadline = time.monotonic() + 50
+    while not list(s.liveliness().get(f"magnified/{run}/learner", timeout=1.0)):
+        assert time.monotonic() < deadline, "no learner"
+        time.sleep(0.2)
+    pub = s.declare_publisher(f"magnified/{run}/rollouts/junk", congestion_control=zenoh.CongestionControl.BLOCK,
+                              reliability=zenoh.Reliability.RELIABLE)
+    time.sleep(0.3)
+    for i in range(30):
+        pub.put(os.urandom(16 + i * 7) if i % 2 else b"\x08\x63" + os.urandom(40))
+        time.sleep(0.005)
+    time.sleep(1.0)
+"""
