@@ -4,6 +4,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -103,6 +104,14 @@ class Collate:
 
 def _worker_init(_: int) -> None:
     torch.set_num_threads(1)  # workers make rasters; the trainer owns the cores' BLAS threads
+
+
+def configure_threads(num_workers: int) -> int:
+    """Leave one core per data worker: oversubscribed OpenMP threads spin and slow a CPU step several-fold.
+    An explicit OMP_NUM_THREADS wins."""
+    if "OMP_NUM_THREADS" not in os.environ:
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) - num_workers))
+    return torch.get_num_threads()
 
 
 def make_loader(data: SFTData, start: int, batch_size: int, num_batches: int, num_workers: int):
@@ -224,6 +233,8 @@ def train_sft(cfg: Config, scenes_glob: str, out_dir: str | Path, eval_glob: str
     t_start = time.time()
     out = Path(out_dir)
     device = pick_device()
+    if device.type == "cpu":
+        configure_threads(cfg.sft.num_workers)
     state: dict[str, Any] = {"step": 0, "samples_seen": 0}
     resume_from = latest_checkpoint(out) if resume else None
     if resume and resume_from is None:

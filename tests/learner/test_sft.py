@@ -27,6 +27,13 @@ ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
 torch.set_num_threads(1)
 
 
+@pytest.fixture(autouse=True)
+def one_thread(monkeypatch):
+    """In-process runs use one BLAS thread, as the subprocesses do, so their weights compare."""
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    torch.set_num_threads(1)
+
+
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory):
     """Train and eval splits written by the real generator (python -m sim.make_scenes) into a tmp dir."""
