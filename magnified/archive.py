@@ -11,7 +11,6 @@ import math
 import os
 import re
 import sys
-import tempfile
 from collections import Counter
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -20,6 +19,7 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
 
+from magnified.protos import compile_protos
 from magnified.rollout import RolloutData, RolloutLimits, RolloutRejected, messages
 
 log = logging.getLogger(__name__)
@@ -57,20 +57,8 @@ def descriptor_set(message_class: type) -> bytes:
 @functools.lru_cache(maxsize=None)
 def foxglove_messages() -> dict[str, type]:
     """Classes of magnified/protos/foxglove/*.proto, compiled with protobuf's well-known types on the path."""
-    from grpc_tools import protoc
-
-    wkt = Path(protoc.__file__).resolve().parent / "_proto"
-    names = sorted(f"foxglove/{p.name}" for p in (PROTOS_DIR / "foxglove").glob("*.proto"))
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "foxglove.pb"
-        args = ["protoc", f"-I{PROTOS_DIR}", f"-I{wkt}", f"--descriptor_set_out={out}", "--include_imports", *names]
-        if protoc.main(args) != 0:
-            raise RuntimeError(f"protoc failed to compile {PROTOS_DIR / 'foxglove'}")
-        fds = descriptor_pb2.FileDescriptorSet.FromString(out.read_bytes())
-    pool = descriptor_pool.DescriptorPool()
-    for fd in fds.file:
-        pool.Add(fd)
-    return dict(message_factory.GetMessageClassesForFiles([fd.name for fd in fds.file], pool))
+    names = tuple(sorted(f"foxglove/{p.name}" for p in (PROTOS_DIR / "foxglove").glob("*.proto")))
+    return compile_protos(PROTOS_DIR, names)
 
 
 def classes_from_schema(schema_data: bytes) -> dict[str, type]:
