@@ -34,6 +34,20 @@ class LaneType(IntEnum):
     BIKE_LANE = 3
 
 
+class RoadLineType(IntEnum):
+    """WOMD RoadLine.type."""
+
+    UNKNOWN = 0
+    BROKEN_SINGLE_WHITE = 1
+    SOLID_SINGLE_WHITE = 2
+    SOLID_DOUBLE_WHITE = 3
+    BROKEN_SINGLE_YELLOW = 4
+    BROKEN_DOUBLE_YELLOW = 5
+    SOLID_SINGLE_YELLOW = 6
+    SOLID_DOUBLE_YELLOW = 7
+    PASSING_DOUBLE_YELLOW = 8
+
+
 class RoadEdgeType(IntEnum):
     UNKNOWN = 0
     BOUNDARY = 1

@@ -2,31 +2,16 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import IntEnum
 
 import numpy as np
 
-from magnified.scene import FeatureKind, LaneType, MapFeature, RoadEdgeType
+from magnified.scene import FeatureKind, LaneType, MapFeature, RoadEdgeType, RoadLineType
 
 LANE_STEP_M = 1.0  # [m] lane-centre vertex spacing
 EDGE_STEP_M = 1.0  # [m] road-edge vertex spacing
 LINE_STEP_M = 2.0  # [m] road-line vertex spacing
 REF_STEP_M = 0.5  # [m] reference-line integration step
 MPH_PER_MPS = 2.2369362920544
-
-
-class RoadLineType(IntEnum):
-    """WOMD RoadLine.type."""
-
-    UNKNOWN = 0
-    BROKEN_SINGLE_WHITE = 1
-    SOLID_SINGLE_WHITE = 2
-    SOLID_DOUBLE_WHITE = 3
-    BROKEN_SINGLE_YELLOW = 4
-    BROKEN_DOUBLE_YELLOW = 5
-    SOLID_SINGLE_YELLOW = 6
-    SOLID_DOUBLE_YELLOW = 7
-    PASSING_DOUBLE_YELLOW = 8
 
 
 def densify(xy: np.ndarray, step: float) -> np.ndarray:
