@@ -13,7 +13,7 @@ from magnified.config import Config
 from magnified.planner import ModelPlanner
 from magnified.rewards import Reward
 from magnified.scoring import collect_rollouts
-from magnified.transport import ActorEndpoint, open_session, resolve_run
+from magnified.transport import ActorEndpoint, WeightsRefused, open_session, resolve_run
 from magnified.weights import policy_from_weights, unpack_weights
 
 log = logging.getLogger("actors")
@@ -62,18 +62,49 @@ class Actor:
         self.sent += len(rollouts)
         return len(rollouts)
 
+    def ensure_learner(self, should_stop) -> bool:
+        """While the learner is away (crashed, restarting), wait for it instead of sampling into the void;
+        False if it stays away past actor.connect_timeout_s or a stop is requested."""
+        if self.endpoint.learner_alive():
+            return True
+        log.info("%s: the learner is gone; waiting up to %.0f s for it to come back", self.actor_id,
+                 self.cfg.actor.connect_timeout_s)
+        deadline = time.monotonic() + self.cfg.actor.connect_timeout_s
+        while not should_stop() and time.monotonic() < deadline:
+            if self.endpoint.learner_alive():
+                log.info("%s: the learner is back", self.actor_id)
+                return True
+            time.sleep(0.5)
+        return False
+
+    def try_pull(self) -> bool:
+        """Pull new weights; a refused or missing reply is logged and retried later, never fatal."""
+        try:
+            self.pull()
+            return True
+        except (WeightsRefused, TimeoutError) as e:
+            log.warning("%s: weights pull failed (%s); keeping version %d and retrying", self.actor_id, e,
+                        self.version)
+            time.sleep(1.0)
+            return False
+
     def run_loop(self, should_stop) -> None:
-        self.pull()
+        while self.planner is None:
+            if should_stop() or not self.ensure_learner(should_stop):
+                return
+            self.try_pull()
         last_print = 0.0
         while not should_stop():
-            status = self.endpoint.learner_status()
-            if status is not None and status.get("stop"):
+            if not self.ensure_learner(should_stop):
+                log.info("%s: no learner came back; stopping", self.actor_id)
+                break
+            if self.endpoint.stop_requested():
                 log.info("%s: the learner says stop", self.actor_id)
                 break
             announced = self.endpoint.latest_announced_version()
             # != rather than >: a learner restarted from an older checkpoint serves a lower version.
-            if announced is not None and announced != self.version:
-                self.pull()
+            if announced is not None and announced != self.version and not self.try_pull():
+                continue
             self.iteration()
             now = time.monotonic()
             if now - last_print > 5.0:

@@ -11,7 +11,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 import shapely  # noqa: E402
 
-from magnified.geometry import box_corners, plan_headings  # noqa: E402
+from magnified.geometry import EdgeIndex, box_corners, plan_headings  # noqa: E402
 from magnified.metrics import offroad, overlap_counts  # noqa: E402
 
 DT = 0.1  # [s]
@@ -153,14 +153,18 @@ def main() -> None:
     rings, poly = city_grid(args.road_points)
     segs = np.concatenate([np.stack([r, np.roll(r, -1, axis=0)], 1) for r in rings])  # (S, 2, 2)
     t_off, (off, _) = timed(lambda: offroad(ego, segs), max(1, args.repeats // 4))
+    t_build, index = timed(lambda: EdgeIndex(segs), max(1, args.repeats // 4))  # what road_edge_index caches
+    t_cached, (off_cached, _) = timed(lambda: offroad(ego, index), max(1, args.repeats // 4))
     t_off_loop, off_ref = timed(lambda: shapely_offroad_loop(ego, poly), args.baseline_repeats)
     t_tree, off_tree = timed(lambda: shapely_strtree_offroad(ego, segs), args.baseline_repeats)
-    same_off = bool(np.array_equal(off, off_ref) and np.array_equal(off, off_tree))
+    same_off = bool(np.array_equal(off, off_ref) and np.array_equal(off, off_tree) and np.array_equal(off, off_cached))
     print(f"off-road: {args.plans} plans x {args.steps} steps x 4 corners vs {len(segs)} edge segments, "
           f"{int(off.sum())} off-road steps, identical to shapely: {same_off}")
     print(f"  vectorised {t_off * 1e3:.1f} ms | shapely prepared-covers loop {t_off_loop * 1e3:.0f} ms "
           f"({t_off_loop / t_off:.2f}x) | shapely STRtree nearest edge + numpy side {t_tree * 1e3:.0f} ms "
           f"({t_tree / t_off:.2f}x)")
+    print(f"  with the road-edge EdgeIndex built once ({t_build * 1e3:.1f} ms) and reused, as score_plans does: "
+          f"{t_cached * 1e3:.1f} ms per call ({t_off_loop / t_cached:.2f}x the covers loop)")
     if not same_off:
         raise SystemExit("off-road flags differ from shapely")
     print(json.dumps({"name": "overlap_counts_vs_shapely_loop", "value": round(t_vec * 1e3, 3), "unit": "ms",

@@ -1,6 +1,7 @@
 """The SFT stage: teacher-forced training on logged driving, open-loop eval, checkpoints and resume."""
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
@@ -15,7 +16,7 @@ import numpy as np
 import torch
 
 from magnified.checkpoint import (CheckpointError, checkpoint_dir, latest_checkpoint, load_checkpoint,
-                                  load_optimizer_state, restore_rng, save_checkpoint)
+                                  load_optimizer_state, load_train_weights, restore_rng, save_checkpoint)
 from magnified.config import Config, SFTConfig
 from magnified.inputs import collate, make_example
 from magnified.metrics import ade_fde, logged_future
@@ -25,6 +26,7 @@ from magnified.scene import Scene
 from magnified.tokenizer import build_tokenizer
 from magnified.trajectory_text import decode_plan, upsample
 
+DEFAULT_EMA_DECAY = 0.99  # until SFTConfig has `ema_decay`; 0 turns the weight average off
 EVAL_KEYS = ("ade_3s", "ade_5s", "ade_8s", "fde_3s", "fde_5s", "fde_8s", "parse_failure_rate")
 
 
@@ -194,6 +196,34 @@ def evaluate_open_loop(policy: Policy, tokenizer: Any, cfg: Config, scenes: list
 # ----------------------------------------------------------------------------- training
 
 
+class WeightAverage:
+    """An exponential moving average of the trained weights: the model SFT evaluates and saves.
+
+    With a high, slowly decaying learning rate the raw iterate is noisy; its average writes
+    well-formed plans far more reliably. The decay ramps up as (1 + step) / (10 + step) so the
+    first steps are not dominated by the initialisation.
+    """
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        self.decay = decay
+        self.model = copy.deepcopy(model)
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module, step: int) -> None:
+        d = min(self.decay, (1 + step) / (10 + step))
+        for avg, new in zip(self.model.state_dict().values(), model.state_dict().values()):
+            if avg.dtype.is_floating_point:
+                avg.lerp_(new, 1.0 - d)
+            else:
+                avg.copy_(new)
+
+
+def ema_decay(cfg: Config) -> float:
+    return float(getattr(cfg.sft, "ema_decay", DEFAULT_EMA_DECAY))
+
+
 @dataclass
 class SFTResult:
     """What a run did: final step, per-step losses of this process, last eval, last checkpoint."""
@@ -250,12 +280,18 @@ def train_sft(cfg: Config, scenes_glob: str, out_dir: str | Path, eval_glob: str
         tokenizer = build_tokenizer(cfg.tokenizer)
         policy = build_policy(cfg, tokenizer, device=device)
     sft = cfg.sft
+    # model.safetensors holds the deployed model: the weight average when there is one, whose raw
+    # training weights then come from train_weights.safetensors.
+    average = WeightAverage(policy, ema_decay(cfg)) if ema_decay(cfg) > 0 else None
+    if resume_from is not None:
+        load_train_weights(resume_from, policy)
     optimizer = make_optimizer(policy, sft)
     if resume_from is not None:
         load_optimizer_state(resume_from, optimizer)
         restore_rng(saved["rng"])
     else:
         torch.manual_seed(sft.seed)
+    deployed = average.model if average is not None else policy
 
     last = min(sft.steps, max_steps) if max_steps is not None else sft.steps
     data = SFTData(SceneDataset(scenes_glob, skip_bad=cfg.data.skip_bad_records), cfg, tokenizer)
@@ -267,10 +303,11 @@ def train_sft(cfg: Config, scenes_glob: str, out_dir: str | Path, eval_glob: str
     bar = tqdm(total=last, initial=state["step"], desc="sft", disable=not progress, mininterval=1.0, file=sys.stderr)
 
     def checkpoint() -> None:
-        st = {"step": state["step"], "policy_version": state["step"], "stage": "sft",
+        st = {"step": state["step"], "policy_version": state["step"], "stage": "sft", "ema_decay": ema_decay(cfg),
               "data_position": {"samples_seen": state["samples_seen"], "num_scenes": data.num_scenes,
                                 "seed": sft.seed}, "lr": lr_at(max(state["step"], 1), sft)}
-        result.checkpoint = save_checkpoint(checkpoint_dir(out, state["step"]), policy, tokenizer, cfg, st, optimizer)
+        result.checkpoint = save_checkpoint(checkpoint_dir(out, state["step"]), deployed, tokenizer, cfg, st, optimizer,
+                                            train_weights=policy if average is not None else None)
 
     evaluated_at = [-1]
 
@@ -278,7 +315,7 @@ def train_sft(cfg: Config, scenes_glob: str, out_dir: str | Path, eval_glob: str
         if not eval_scenes:
             return
         evaluated_at[0] = state["step"]
-        result.eval = evaluate_open_loop(policy, tokenizer, cfg, eval_scenes)
+        result.eval = evaluate_open_loop(deployed, tokenizer, cfg, eval_scenes)
         for k, v in result.eval.items():
             writer.add_scalar(f"eval/{k}", v, state["step"])
         bar.write(f"step {state['step']}: " + " ".join(f"{k}={result.eval[k]:.3f}" for k in
@@ -299,6 +336,8 @@ def train_sft(cfg: Config, scenes_glob: str, out_dir: str | Path, eval_glob: str
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), sft.grad_clip)
             optimizer.step()
+            if average is not None:
+                average.update(policy, step)
             state["step"], state["samples_seen"] = step, state["samples_seen"] + sft.batch_size
             loss_value = float(loss.detach())
             result.losses.append(loss_value)
@@ -349,7 +388,8 @@ def main(args: Any, cfg: Config) -> int:
         print(f"SFT done: step {result.step} in {result.wall_s:.0f} s; open-loop on {ev['num_scenes']} eval scenes: "
               f"ADE@3/5/8s {ev['ade_3s']:.2f}/{ev['ade_5s']:.2f}/{ev['ade_8s']:.2f} m, "
               f"FDE@8s {ev['fde_8s']:.2f} m, parse failures {100 * ev['parse_failure_rate']:.1f}%, "
-              f"constant velocity ADE@8s {ev['cv_ade_8s']:.2f} m ({100 * (1 - ev['ade_8s_vs_cv']):.0f}% lower)")
+              f"constant velocity ADE@8s {ev['cv_ade_8s']:.2f} m"
+              + (f" ({100 * (1 - ev['ade_8s_vs_cv']):.0f}% lower)" if ev["cv_ade_8s"] > 0.1 else ""))
     else:
         print(f"SFT done: step {result.step} in {result.wall_s:.0f} s (no eval scenes)")
     print(json.dumps(info))

@@ -18,6 +18,7 @@ from magnified.config import ConfigError, load_config, to_toml
 
 STEP_DIR = re.compile(r"^step_(\d{7,})$")
 OPTIMIZER_META = "magnified_optimizer"
+TRAIN_WEIGHTS = "train_weights.safetensors"  # raw weights behind a weight-averaged model.safetensors
 
 
 class CheckpointError(RuntimeError):
@@ -147,10 +148,13 @@ def load_optimizer_state(directory: str | Path, optimizer: torch.optim.Optimizer
 
 
 def save_checkpoint(directory: str | Path, policy: torch.nn.Module, tokenizer: Any, cfg: Any,
-                    state: dict[str, Any], optimizer: torch.optim.Optimizer | None = None) -> Path:
+                    state: dict[str, Any], optimizer: torch.optim.Optimizer | None = None,
+                    train_weights: torch.nn.Module | None = None) -> Path:
     """Write a checkpoint directory atomically: a temp dir beside it, then os.replace.
 
     state must hold "step"; "policy_version" defaults to the step, "rng" to the current RNG state.
+    `policy` is the model to deploy (model.safetensors). When it is a weight average, the raw
+    weights the optimizer steps are `train_weights` (train_weights.safetensors), for resuming.
     """
     final = Path(directory)
     state = dict(state)
@@ -166,6 +170,8 @@ def save_checkpoint(directory: str | Path, policy: torch.nn.Module, tokenizer: A
         raise CheckpointError(f"cannot create checkpoint {final}: {e}") from None
     try:
         save_file(state_tensors(policy), str(tmp / "model.safetensors"), metadata={"format": "pt"})
+        if train_weights is not None:
+            save_file(state_tensors(train_weights), str(tmp / TRAIN_WEIGHTS), metadata={"format": "pt"})
         if optimizer is not None:
             tensors, meta = _optimizer_flat(optimizer)
             save_file(tensors, str(tmp / "optimizer.safetensors"), metadata={OPTIMIZER_META: json.dumps(meta)})
@@ -201,6 +207,19 @@ def read_state(directory: str | Path) -> dict[str, Any]:
         return json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as e:
         raise CheckpointError(f"{path}: cannot read checkpoint state: {e}") from None
+
+
+def load_train_weights(directory: str | Path, module: torch.nn.Module) -> bool:
+    """Load train_weights.safetensors into `module` if the checkpoint has it; returns whether it did."""
+    path = Path(directory) / TRAIN_WEIGHTS
+    if not path.is_file():
+        return False
+    try:
+        tensors = load_file(str(path))
+    except Exception as e:  # SafetensorError
+        raise CheckpointError(f"{path}: cannot read training weights: {e}") from None
+    load_state_tensors(module, tensors, where=str(path))
+    return True
 
 
 def load_checkpoint(directory: str | Path, device: torch.device | str | None = None):

@@ -116,7 +116,7 @@ class SFTConfig:
 class RewardConfig:
     w_o: float = _f(0.5, "off-road weight: r_t = -(1-w_o) c_t - w_o I_t")
     level: str = _f("token", "token: each waypoint's reward on its token; sequence: sum on the last token")
-    parse_failure_penalty: float = _f(1.0, "penalty placed on the token where parsing failed")
+    parse_failure_penalty: float = _f(1.0, "penalty per unwritten waypoint (at least one), on the token where parsing failed")
     comfort: float = _f(0.0, "weight of the jerk comfort term (off by default)")
     progress: float = _f(0.0, "weight of the route-progress term (off by default)")
     infeasibility: float = _f(0.0, "weight of the kinematic-infeasibility term (off by default)")

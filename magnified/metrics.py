@@ -6,9 +6,9 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-from magnified.geometry import (box_corners, box_frames, circle_pairs, frames_overlap, plan_headings,
+from magnified.geometry import (EdgeIndex, box_corners, frame_rows, overlapping_pairs, plan_headings,
                                 signed_distance_to_edges)
-from magnified.scene import FeatureKind, Scene, wrap_angle
+from magnified.scene import FeatureKind, Roadgraph, Scene, wrap_angle
 
 METRIC_KEYS = (
     "ade_3s", "ade_5s", "ade_8s", "fde_3s", "fde_5s", "fde_8s",
@@ -21,7 +21,7 @@ MIN_LOG_PROGRESS_M = 1.0  # [m] route progress is only defined when the log move
 MAX_ACCEL = 10.4  # [m/s^2] Waymax kinematic-infeasibility bound on |acceleration|
 MAX_CURVATURE = 0.3  # [1/m] Waymax bound on |steering curvature|
 MIN_STEP_M = 0.05  # [m per step] curvature is only judged where the plan moves at least this much
-_PAIR_CHUNK = 400_000  # box pairs tested per block
+_ONES6 = np.ones(6)  # sums a frame's 6 fields: finite exactly when every field is
 
 
 @dataclass(frozen=True)
@@ -36,6 +36,15 @@ class Masked:
 
 
 # ----------------------------------------------------------------------------- per step
+
+
+def _finite_frames(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Frames as rows (6, n) of the finite ones of boxes (N, 4, 2) or (N, 8), and their indices (n,):
+    a non-finite box overlaps nothing (normally every box is kept)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        f = frame_rows(corners)  # (6, N)
+        keep = np.flatnonzero(np.isfinite(_ONES6 @ f))
+    return (f if len(keep) == f.shape[1] else f[:, keep]), keep
 
 
 def overlap_counts(ego_corners: np.ndarray, agent_corners: np.ndarray, agent_valid: np.ndarray) -> np.ndarray:
@@ -55,43 +64,42 @@ def overlap_counts(ego_corners: np.ndarray, agent_corners: np.ndarray, agent_val
     flat_valid = np.flatnonzero(valid)  # valid agent boxes only
     if len(flat_valid) == 0 or b == 0:
         return counts
-    gi, ti = flat_valid // (valid.shape[1] * t), flat_valid % t  # batch row and time step of each
-    ego_boxes = ego.reshape(-1, 4, 2)  # (B*T, 4, 2)
-    agent_boxes = agents.reshape(-1, 4, 2)[flat_valid]  # (V, 4, 2)
-    ef, af = box_frames(ego_boxes), box_frames(agent_boxes)  # (B*T, 6), (V, 6)
-    # A non-finite box overlaps nothing; keep the finite ones (all of them, normally).
-    ke = np.flatnonzero(np.isfinite(ef @ np.ones(6)))
-    ka = np.flatnonzero(np.isfinite(af @ np.ones(6)))
-    fe = ef if len(ke) == len(ef) else ef[ke]
-    fa = af if len(ka) == len(af) else af[ka]
-    eb, et = np.divmod(ke, t)
-    group_e = et if shared else eb * t + et
-    group_a = ti[ka] if shared else gi[ka] * t + ti[ka]
-    # Group = time step (agents shared by the batch) or (plan, time step); bounding circles prune pairs.
-    re = np.sqrt(fe[:, 4] ** 2 + fe[:, 5] ** 2)  # bounding-circle radii
-    ra = np.sqrt(fa[:, 4] ** 2 + fa[:, 5] ** 2)
-    ie, ia = circle_pairs(fe[:, :2], re, group_e, fa[:, :2], ra, group_a)
-    ie, ia = ke[ie], ka[ia]
-    flat = counts.reshape(-1)
-    for s in range(0, len(ie), _PAIR_CHUNK):
-        pe, pa = ie[s:s + _PAIR_CHUNK], ia[s:s + _PAIR_CHUNK]
-        hit = frames_overlap(ef[pe], af[pa])  # (n,)
-        flat += np.bincount(pe[hit], minlength=b * t).astype(np.int32)
+    fe, ke = _finite_frames(ego.reshape(-1, 4, 2))  # (6, B*T) normally
+    fa, ka = _finite_frames(np.take(agents.reshape(-1, 8), flat_valid, axis=0))  # (6, V) normally
+    # Group = time step (agents shared by the batch) or (plan, time step), both from the flat indices.
+    fv = flat_valid[ka]
+    group_e = ke % t if shared else ke
+    group_a = fv % t if shared else fv // (valid.shape[1] * t) * t + fv % t
+    ie, _ = overlapping_pairs(fe, group_e, fa, group_a)
+    counts.reshape(-1)[:] = np.bincount(ke[ie], minlength=b * t)
     return counts
 
 
-def offroad(ego_corners: np.ndarray, edge_segments: np.ndarray) -> Masked:
+def road_edge_index(roadgraph: Roadgraph) -> EdgeIndex | None:
+    """The roadgraph's ROAD_EDGE segments as an EdgeIndex, built on first use and cached on the
+    (frozen) roadgraph like its segments(); None when it has no road edges."""
+    cache = roadgraph.__dict__.setdefault("_edge_index_cache", {})
+    if FeatureKind.ROAD_EDGE not in cache:
+        segs = roadgraph.segments(FeatureKind.ROAD_EDGE)
+        cache[FeatureKind.ROAD_EDGE] = EdgeIndex(segs) if len(segs) else None
+    return cache[FeatureKind.ROAD_EDGE]
+
+
+def offroad(ego_corners: np.ndarray, edge_segments: np.ndarray | EdgeIndex | None) -> Masked:
     """I_t: any ego corner on the off-road side of its nearest road edge, (B, T) bool.
 
-    ego_corners (..., 4, 2) [m]; edge_segments (S, 2, 2) [m], road on each edge's left.
-    With no road edges the value is False and invalid everywhere.
+    ego_corners (..., 4, 2) [m]; edge_segments (S, 2, 2) [m], road on each edge's left, or an
+    EdgeIndex of them (road_edge_index) to reuse across calls. With no road edges (none, or None)
+    the value is False and invalid everywhere.
     """
     corners = np.asarray(ego_corners, np.float64)
     shape = corners.shape[:-2]
-    segs = np.asarray(edge_segments, np.float64).reshape(-1, 2, 2)
-    if len(segs) == 0:
-        return Masked(np.zeros(shape, bool), np.zeros(shape, bool))
-    sd = signed_distance_to_edges(corners, segs)  # (..., 4)
+    edges = edge_segments
+    if not isinstance(edges, EdgeIndex):
+        edges = np.zeros((0, 2, 2)) if edges is None else np.asarray(edges, np.float64).reshape(-1, 2, 2)
+        if len(edges) == 0:
+            return Masked(np.zeros(shape, bool), np.zeros(shape, bool))
+    sd = signed_distance_to_edges(corners, edges)  # (..., 4)
     return Masked((sd > OFFROAD_EPS_M).any(-1), np.ones(shape, bool))
 
 
@@ -269,10 +277,11 @@ class PlanCosts:
 
 
 def score_plans_against(ego_xy: np.ndarray, ego_heading: np.ndarray, ego_size: tuple[float, float],
-                        agent_corners: np.ndarray, agent_valid: np.ndarray, edge_segments: np.ndarray,
-                        ego_valid: np.ndarray | None = None) -> PlanCosts:
+                        agent_corners: np.ndarray, agent_valid: np.ndarray,
+                        edge_segments: np.ndarray | EdgeIndex | None, ego_valid: np.ndarray | None = None) -> PlanCosts:
     """Costs of ego plans xy (K, T, 2) with headings (K, T) and size (length, width) [m] against
-    agent boxes (A, T, 4, 2) valid (A, T) and road edges (S, 2, 2), all in one frame."""
+    agent boxes (A, T, 4, 2) valid (A, T) and road edges (S, 2, 2) or their EdgeIndex (see offroad),
+    all in one frame."""
     ego_xy = np.asarray(ego_xy, np.float64)
     k, t = ego_xy.shape[:2]
     valid = np.ones((k, t), bool) if ego_valid is None else np.asarray(ego_valid, bool)
@@ -315,8 +324,8 @@ def score_plans(scene: Scene, plans_10hz: np.ndarray, ego_length: float | None =
         held = np.where((last >= 0)[..., None], np.take_along_axis(plans, np.maximum(last, 0)[..., None], 1), origin)
     heading = plan_headings(held, float(tr.heading[sdc, t0]), origin_xy=origin)  # (K, T)
     corners, valid = scene_agents(scene, plans.shape[1])
-    return score_plans_against(plans, heading, (length, width), corners, valid,
-                               scene.roadgraph.segments(FeatureKind.ROAD_EDGE), plan_valid)
+    return score_plans_against(plans, heading, (length, width), corners, valid, road_edge_index(scene.roadgraph),
+                               plan_valid)
 
 
 def logged_future(scene: Scene, num_steps: int) -> tuple[np.ndarray, np.ndarray]:

@@ -96,10 +96,11 @@ class Reward:
         return RewardTerms(total=np.asarray(total, np.float32), terms=terms)
 
     def token_rewards(self, waypoint_rewards: np.ndarray, waypoint_token: np.ndarray, num_tokens: int,
-                      failure_token: int | None) -> np.ndarray:
-        """token_rewards with this reward's parse-failure penalty and level."""
-        return token_rewards(waypoint_rewards, waypoint_token, num_tokens, failure_token,
-                             self.cfg.parse_failure_penalty, self.cfg.level)
+                      failure_token: int | None, missing_waypoints: int = 0) -> np.ndarray:
+        """token_rewards with this reward's level and parse-failure penalty, charged once per waypoint the
+        plan failed to write (at least once), so stopping early never costs less than the waypoints it skips."""
+        penalty = self.cfg.parse_failure_penalty * max(1, int(missing_waypoints))
+        return token_rewards(waypoint_rewards, waypoint_token, num_tokens, failure_token, penalty, self.cfg.level)
 
 
 # ----------------------------------------------------------------------------- 10 Hz -> waypoints

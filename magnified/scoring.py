@@ -46,11 +46,12 @@ def score_plan(scene: Scene, plan: PlanResult, cfg: Config, reward: Reward) -> S
     wc = waypoint_costs(costs, 0, s, plan_10hz=xy10)
     terms = reward.waypoint_rewards(wc)
     k = plan.num_parsed
+    missing = cfg.trajectory.num_waypoints - k
     rewards = reward.token_rewards(terms.total[:k], plan.alignment.waypoint_token[:k], len(plan.tokens),
-                                   plan.alignment.failure_token)
+                                   plan.alignment.failure_token, missing_waypoints=missing)
     summed = {name: float(v[:k].sum()) for name, v in terms.terms.items()}
     if plan.alignment.failure_token is not None:
-        summed["parse_failure"] = -float(reward.cfg.parse_failure_penalty)
+        summed["parse_failure"] = -float(reward.cfg.parse_failure_penalty) * max(1, missing)
     return ScoredPlan(token_rewards=rewards, overlap=wc.overlap[:k], offroad=wc.offroad[:k], terms=summed,
                       costs=costs)
 

@@ -9,9 +9,9 @@ import numpy as np
 
 from magnified.config import Config
 from magnified.geometry import box_corners
-from magnified.metrics import (Masked, PlanCosts, ade_fde, aggregate, kinematic_infeasibility, logged_future, metric_record,
+from magnified.metrics import (Masked, PlanCosts, road_edge_index, ade_fde, aggregate, kinematic_infeasibility, logged_future, metric_record,
                                route_progress, scene_metrics, score_plans_against)
-from magnified.scene import FeatureKind, Scene
+from magnified.scene import Scene
 from magnified.trajectory_text import upsample
 from sim import simulator
 from sim.dynamics import get_dynamics
@@ -155,7 +155,7 @@ def score_executed(log: Scene, ego_xy: np.ndarray, ego_heading: np.ndarray, agen
     h = len(ego_xy)
     xy, heading = np.asarray(ego_xy, np.float64)[None], np.asarray(ego_heading, np.float64)[None]  # (1, H, 2), (1, H)
     size = (float(log.tracks.length[sdc, t0]), float(log.tracks.width[sdc, t0]))
-    costs = score_plans_against(xy, heading, size, agent_corners, agent_valid, log.roadgraph.segments(FeatureKind.ROAD_EDGE))
+    costs = score_plans_against(xy, heading, size, agent_corners, agent_valid, road_edge_index(log.roadgraph))
     log_xy, log_ok = logged_future(log, h)
     origin = log.sdc_xy[t0]
     if log.route is not None:

@@ -9,10 +9,10 @@ from gymnasium import spaces
 
 from magnified.config import Config, load_config
 from magnified.geometry import box_corners
-from magnified.metrics import score_plans_against
+from magnified.metrics import road_edge_index, score_plans_against
 from magnified.raster import render as render_raster
 from magnified.route import sample_route
-from magnified.scene import FeatureKind, Frame, Scene
+from magnified.scene import Frame, Scene
 from magnified.trajectory_text import upsample
 from sim import simulator
 from sim.dynamics import get_dynamics
@@ -115,7 +115,7 @@ class LogReplayEnv(gym.Env):
         self._plans.append((st.timestep - st.start, world))
         rollout = self.dynamics(world[None, :n], pose[None], st.dt)
         overlap, offroad = np.zeros(n), np.zeros(n)
-        edges = st.log.roadgraph.segments(FeatureKind.ROAD_EDGE)
+        edges = road_edge_index(st.log.roadgraph)
         sdc = st.sdc
         others = np.flatnonzero(np.arange(st.x.shape[0]) != sdc)
         size = (float(st.length[sdc, st.start]), float(st.width[sdc, st.start]))

@@ -143,7 +143,12 @@ def test_actor_kill_restart_learner_and_junk_messages(tiny_run, tmp_path):
         junk = subprocess.run([sys.executable, "-c", JUNK, str(port), "rlft"], env=env(), cwd=ROOT,
                               capture_output=True, text=True, timeout=60)
         assert junk.returncode == 0, junk.stderr
-        log = finish(learner, 240)
+        try:
+            log = finish(learner, 240)
+        except BaseException:
+            stop(actors)
+            print("actors output:\n", actors.stdout.read()[-4000:])
+            raise
         assert learner.returncode == 0, log[-3000:]
         assert f"resuming from" in log and f"step {first['step']}" in log
         rejected = json.loads(re.search(r"rejected messages: (\{.*\})", log).group(1).replace("'", '"'))

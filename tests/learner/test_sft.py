@@ -86,6 +86,10 @@ def test_tiny_sft_lowers_loss_and_writes_everything(scenes, tmp_path):
     assert result.checkpoint == tmp_path / "run" / "checkpoints" / "step_0000010"
     assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir()) == ["step_0000005", "step_0000010"]
     assert list((tmp_path / "run" / "tb").glob("events.out.tfevents.*"))
+    # model.safetensors is the weight average; the raw weights needed to resume sit beside it.
+    assert (result.checkpoint / "train_weights.safetensors").is_file()
+    raw, avg = load_file(str(result.checkpoint / "train_weights.safetensors")), load_file(str(result.checkpoint / "model.safetensors"))
+    assert raw.keys() == avg.keys() and any(not torch.equal(raw[k], avg[k]) for k in raw)
     for key in ("ade_3s", "ade_5s", "ade_8s", "fde_8s", "parse_failure_rate", "cv_ade_8s"):
         assert np.isfinite(result.eval[key]), key
     assert 0.0 <= result.eval["parse_failure_rate"] <= 1.0 and result.eval["num_scenes"] == 4

@@ -4,7 +4,8 @@ import pytest
 import shapely
 
 from magnified import geometry
-from magnified.geometry import EdgeIndex, box_corners, boxes_overlap, plan_headings, signed_distance_to_edges
+from magnified.geometry import (EdgeIndex, box_corners, box_frames, boxes_overlap, frame_rows, frames_overlap,
+                                overlapping_pairs, plan_headings, signed_distance_to_edges)
 from tests.fixtures import convex_polygon, ring_segments
 
 
@@ -49,6 +50,41 @@ def test_overlap_broadcasts():
     a = box_corners(np.zeros((2, 1)), 0.0, 0.0, 4.0, 2.0)  # (2, 1, 4, 2)
     b = box_corners(np.array([0.0, 3.0, 10.0]), 0.0, 0.0, 4.0, 2.0)  # (3, 4, 2)
     assert boxes_overlap(a, b).tolist() == [[True, True, False]] * 2
+
+
+def _brute_pairs(fa: np.ndarray, ga: np.ndarray, fb: np.ndarray, gb: np.ndarray) -> np.ndarray:
+    return frames_overlap(fa.T[:, None], fb.T[None]) & (ga[:, None] == gb[None])  # (N, M) every pair tested
+
+
+@pytest.mark.parametrize("offset", [0.0, 3.0e5])  # far from the origin: float32 y bounds must stay conservative
+def test_overlapping_pairs_equals_every_pair_tested(monkeypatch, offset):
+    monkeypatch.setattr(geometry, "_CANDIDATE_CHUNK", 64)  # many blocks, and single a's wider than a block
+    rng = np.random.default_rng(5)
+    for trial in range(20):
+        n, m = int(rng.integers(1, 120)), int(rng.integers(1, 150))
+        a = _random_boxes(rng, n, 8.0) + offset
+        b = _random_boxes(rng, m, 8.0) + offset
+        if trial % 4 == 0:
+            a[0] = box_corners(offset, offset, 0.3, 40.0, 20.0)  # one huge box: more candidates than a block
+        if trial % 5 == 0:
+            b[: m // 3] = box_corners(offset, offset, 0.0, 0.0, 1.0)  # zero-area boxes overlap nothing
+        groups = np.array([-7, 0, 3, 10**12])[: int(rng.integers(1, 5))]  # sparse ids are renumbered
+        ga, gb = rng.choice(groups, n), rng.choice(groups, m)
+        fa, fb = frame_rows(a), frame_rows(b)
+        ia, ib = overlapping_pairs(fa, ga, fb, gb)
+        got = np.zeros((n, m), bool)
+        got[ia, ib] = True
+        assert len(ia) == got.sum() and (np.diff(ia) >= 0).all()  # each pair once, in order of a
+        np.testing.assert_array_equal(got, _brute_pairs(fa, ga, fb, gb))
+    empty = overlapping_pairs(np.zeros((6, 0)), np.zeros(0, int), frame_rows(a), gb)
+    assert len(empty[0]) == len(empty[1]) == 0
+
+
+def test_frame_rows_are_box_frames():
+    c = _random_boxes(np.random.default_rng(6), 50, 5.0)
+    np.testing.assert_array_equal(frame_rows(c).T, box_frames(c))
+    f = box_frames(box_corners(0.0, 0.0, 0.0, 0.0, 2.0))
+    assert f[4] == 0 and f[5] == 0  # zero-area: no extent
 
 
 def test_plan_headings_tangent_and_stops():

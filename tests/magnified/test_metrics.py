@@ -5,13 +5,16 @@ import numpy as np
 import pytest
 import shapely
 
-from magnified.geometry import box_corners, plan_headings
+from magnified import metrics
+from magnified.geometry import EdgeIndex, box_corners, plan_headings
 from magnified.metrics import (METRIC_KEYS, Masked, ade_fde, aggregate, kinematic_flags, kinematic_infeasibility,
                                offroad,
-                               overlap_counts, route_progress, scene_metrics, score_plans, score_plans_against)
+                               overlap_counts, road_edge_index, route_progress, scene_metrics, score_plans,
+                               score_plans_against)
 from magnified.scene import FeatureKind, Roadgraph
-from tests.fixtures import (DT, EGO_LENGTH, constant_velocity_plan, convex_polygon, ring_segments, lead_braking_scene, logged_plan,
-                            scene_offroad_at, scene_with_overlap_at, straight_road_scene)
+from tests.fixtures import (DT, EGO_LENGTH, EGO_WIDTH, constant_velocity_plan, convex_polygon, ring_segments,
+                            lead_braking_scene, logged_plan, scene_offroad_at, scene_with_overlap_at,
+                            straight_road_scene)
 
 
 def _random_plans(rng: np.random.Generator, k: int, t: int) -> tuple[np.ndarray, np.ndarray]:
@@ -106,6 +109,39 @@ def test_flipping_every_road_edge_flips_offroad():
     costs_f = score_plans(dataclasses.replace(scene, roadgraph=Roadgraph(flipped)).in_ego_frame(),
                           logged_plan(scene)[None])
     assert costs_f.offroad.all()
+
+
+def test_road_edge_index_is_built_once_per_roadgraph_and_scores_the_same(monkeypatch):
+    built = []
+
+    class CountedIndex(EdgeIndex):
+        def __init__(self, segments):
+            built.append(len(segments))
+            super().__init__(segments)
+
+    monkeypatch.setattr(metrics, "EdgeIndex", CountedIndex)
+    scene = scene_offroad_at(t=30).in_ego_frame()
+    rg = scene.roadgraph
+    for _ in range(3):
+        score_plans(scene, logged_plan(scene)[None])
+    assert len(built) == 1  # score_plans built the road-edge index once, then reused it
+    index = road_edge_index(rg)
+    assert isinstance(index, EdgeIndex) and road_edge_index(rg) is index  # cached on the roadgraph
+    np.testing.assert_array_equal(index.segments, rg.segments(FeatureKind.ROAD_EDGE))
+    rng = np.random.default_rng(12)
+    plans = logged_plan(scene)[None] + rng.normal(0, 1.5, (8, 80, 2)).cumsum(1) * 0.2  # (8, T, 2)
+    ego = box_corners(plans[..., 0], plans[..., 1], plan_headings(plans, 0.0), EGO_LENGTH, EGO_WIDTH)
+    by_index, by_segments = offroad(ego, index), offroad(ego, rg.segments(FeatureKind.ROAD_EDGE))
+    np.testing.assert_array_equal(by_index.value, by_segments.value)
+    assert by_index.valid.all() and 0 < by_index.value.sum() < by_index.value.size
+    costs = score_plans(scene, plans)
+    assert len(built) == 1
+    flipped = tuple(dataclasses.replace(f, points=f.points[::-1]) if f.kind == FeatureKind.ROAD_EDGE else f
+                    for f in rg.features)
+    assert road_edge_index(Roadgraph(flipped)) is not index  # another roadgraph, another index
+    no_edges = Roadgraph(tuple(f for f in rg.features if f.kind != FeatureKind.ROAD_EDGE))
+    assert road_edge_index(no_edges) is None and not offroad(ego, None).valid.any()
+    np.testing.assert_array_equal(costs.offroad[0], offroad(ego[:1], rg.segments(FeatureKind.ROAD_EDGE)).value[0])
 
 
 def test_invalid_steps_do_not_bend_the_last_valid_heading():

@@ -120,3 +120,13 @@ def test_token_rewards_reject_bad_indices():
         token_rewards(np.array([1.0, 2.0]), np.array([1]), 4, None, 1.0)
     with pytest.raises(ValueError, match="failure token"):
         token_rewards(np.array([1.0]), np.array([1]), 4, 7, 1.0)
+
+
+def test_parse_failure_is_charged_per_unwritten_waypoint():
+    # Stopping after 2 of 16 waypoints must not be cheaper than writing the 14 it skipped.
+    reward = Reward(RewardConfig(parse_failure_penalty=0.5))
+    r = reward.token_rewards(np.array([0.0, 0.0]), np.array([3, 7]), 10, 9, missing_waypoints=14)
+    assert r[9] == -7.0 and r.sum() == -7.0
+    # A malformed plan that wrote every waypoint still pays the penalty once.
+    r = reward.token_rewards(np.zeros(16), np.arange(16), 20, 19, missing_waypoints=0)
+    assert r[19] == -0.5

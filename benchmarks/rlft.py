@@ -1,0 +1,276 @@
+"""Benchmark: distributed RLFT rollouts/s into the learner with 2 actor processes vs 1, and the learner step's time split."""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import torch  # noqa: E402
+
+from magnified.checkpoint import latest_checkpoint, load_checkpoint  # noqa: E402
+from magnified.config import load_config  # noqa: E402
+
+TINY = ROOT / "configs" / "tiny.toml"
+DEFAULT_SCENES = ROOT / "data" / "synthetic" / "train"
+ACTOR_STATUS = re.compile(r"(actor\d+-\d+): (\d+) rollouts \(([\d.]+)/s\)")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def child_env() -> dict:
+    e = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    e["PYTHONPATH"] = str(ROOT) + os.pathsep + e.get("PYTHONPATH", "")
+    return e
+
+
+def transport_args(port: int) -> list[str]:
+    ep = f'["tcp/127.0.0.1:{port}"]'
+    return ["--set", f"transport.listen={ep}", "--set", f"transport.connect={ep}"]
+
+
+def run_checked(cmd: list[str], what: str) -> None:
+    done = subprocess.run(cmd, env=child_env(), cwd=ROOT, capture_output=True, text=True)
+    if done.returncode != 0:
+        sys.exit(f"{what} failed ({done.returncode}):\n{(done.stdout + done.stderr)[-3000:]}")
+
+
+def tiny_checkpoint(tmp: Path) -> tuple[Path, str]:
+    """Tiny scenes and a 2-step tiny SFT checkpoint, for a machine with no runs/sft yet."""
+    py = sys.executable
+    print("no checkpoint under runs/sft: building a tiny one with configs/tiny.toml", flush=True)
+    run_checked([py, "-m", "sim.make_scenes", "--config", str(TINY), "--out", str(tmp / "scenes"),
+                 "--num-scenes", "12"], "sim.make_scenes")
+    scenes = str(tmp / "scenes" / "*")
+    run_checked([py, "-m", "learner", "--stage", "sft", "--config", str(TINY), "--scenes", scenes,
+                 "--eval-scenes", scenes, "--out", str(tmp / "sft"), "--max-steps", "2"], "learner --stage sft")
+    return latest_checkpoint(tmp / "sft"), scenes
+
+
+def scalars(tb_dir: Path, tag: str) -> list:
+    """ScalarEvents (wall_time, step, value) of one TensorBoard tag, in step order."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(tb_dir), size_guidance={"scalars": 0, "histograms": 1, "tensors": 1})
+    acc.Reload()
+    return sorted(acc.Scalars(tag), key=lambda e: e.step) if tag in acc.Tags()["scalars"] else []
+
+
+def stop_tree(proc: subprocess.Popen) -> None:
+    """Kill a launcher that did not exit by itself, with the processes it started (ours, by pid)."""
+    if proc.poll() is not None:
+        return
+    import psutil
+
+    for child in psutil.Process(proc.pid).children(recursive=True):
+        child.kill()
+    proc.kill()
+    proc.communicate()
+
+
+def distributed_run(config: str, ckpt: Path, scenes: str, n_actors: int, steps: int, warmup: int,
+                    tmp: Path, timeout_s: float) -> dict:
+    """One learner + `n_actors` actor processes over loopback Zenoh until the learner's --max-steps."""
+    from magnified.archive import iter_archive
+
+    port, out = free_port(), tmp / f"rlft_{n_actors}actor"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    actors_log_path = out.parent / f"actors_{n_actors}.log"
+    py = sys.executable
+    learner_cmd = [py, "-m", "learner", "--stage", "rlft", "--config", config, *transport_args(port),
+                   "--init", str(ckpt), "--out", str(out), "--max-steps", str(steps)]
+    actors_cmd = [py, "-m", "actors", "--n", str(n_actors), "--config", config, *transport_args(port),
+                  "--scenes", scenes, "--run", out.name]
+    started = time.monotonic()
+    learner = subprocess.Popen(learner_cmd, env=child_env(), cwd=ROOT, stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    serving = threading.Event()
+
+    def read_learner() -> None:
+        for line in learner.stdout:
+            lines.append(line)
+            if "serving weights" in line:
+                serving.set()
+
+    reader = threading.Thread(target=read_learner, daemon=True)
+    reader.start()
+    actors = None
+    try:
+        # An actor that asks for weights before the learner serves its first version exits with
+        # WeightsRefused ("the learner has no weights yet"), so the actors start after that.
+        while not serving.wait(0.2):
+            if learner.poll() is not None or time.monotonic() - started > timeout_s:
+                reader.join(5)
+                sys.exit(f"the learner never served weights (rc {learner.poll()}):\n{''.join(lines)[-3000:]}")
+        with open(actors_log_path, "w") as sink:  # a file, so a long run never fills a pipe
+            actors = subprocess.Popen(actors_cmd, env=child_env(), cwd=ROOT, stdout=sink, stderr=subprocess.STDOUT)
+        learner.wait(timeout=max(1.0, timeout_s - (time.monotonic() - started)))
+        reader.join(10)
+        actors.wait(timeout=60)  # they exit on the learner's stop flag
+    except subprocess.TimeoutExpired:
+        sys.exit(f"{n_actors}-actor run did not finish in {timeout_s:.0f} s:\n{''.join(lines)[-3000:]}")
+    finally:
+        stop_tree(learner)
+        if actors is not None:
+            stop_tree(actors)
+    wall = time.monotonic() - started
+    learner_log = "".join(lines)
+    actors_log = actors_log_path.read_text(errors="replace")
+    if learner.returncode != 0:
+        sys.exit(f"learner failed ({learner.returncode}):\n{learner_log[-3000:]}\nactors:\n{actors_log[-2000:]}")
+
+    # Steady state: the learner's step-completion times (TensorBoard wall times) after `warmup` steps.
+    # Each step trains on exactly rl.batch_size rollouts, so trained rollouts/s = B * steps / seconds.
+    events = scalars(out / "tb", "intake/rollouts_per_s")
+    stale = {e.step: e.value for e in scalars(out / "tb", "intake/dropped_stale")}
+    if len(events) <= warmup + 1:
+        sys.exit(f"{n_actors}-actor run logged {len(events)} steps; need more than warmup + 1 = {warmup + 1}")
+    rollouts = list(iter_archive(out / "rollouts"))
+    batch = len(rollouts) // len(events)
+    # The window opens once every actor has delivered (steps are 1-based; rollout i was trained at i // B + 1).
+    joined: dict[str, int] = {}
+    for i, r in enumerate(rollouts):
+        joined.setdefault(r.actor_id, i // batch + 1)
+    if len(joined) < n_actors:
+        sys.exit(f"only {len(joined)} of {n_actors} actors reached the learner in {len(events)} steps; raise --steps")
+    start = max(warmup + 1, max(joined.values()))
+    if start >= events[-1].step:
+        sys.exit(f"the last actor joined at step {start} of {events[-1].step}; raise --steps")
+    first, last = next(e for e in events if e.step == start), events[-1]
+    seconds = last.wall_time - first.wall_time
+    trained = batch * (last.step - first.step)
+    dropped = stale.get(last.step, 0.0) - stale.get(first.step, 0.0)
+    created = sorted(r.created_unix_ns for r in rollouts[start * batch:])
+    per_actor: dict[str, int] = {}
+    for r in rollouts:
+        per_actor[r.actor_id] = per_actor.get(r.actor_id, 0) + 1
+    produced = {m.group(1): float(m.group(3)) for m in ACTOR_STATUS.finditer(actors_log)}  # last line per actor
+    return {
+        "actors": n_actors, "steps": len(events), "start": start, "batch": batch, "wall_s": wall,
+        "window_s": seconds,
+        "rollouts_per_s": trained / seconds,
+        "received_per_s": (trained + dropped) / seconds,  # + the rollouts dropped as too stale
+        "created_span_per_s": (len(created) - 1) / max((created[-1] - created[0]) / 1e9, 1e-9),
+        "dropped_stale": int(stale.get(last.step, 0.0)), "per_actor": per_actor,
+        "actor_reported_per_s": produced,
+        "versions": (min(r.policy_version for r in rollouts), max(r.policy_version for r in rollouts)),
+    }
+
+
+def time_split(config: str, ckpt: Path, scenes: str, steps: int) -> dict:
+    """Mean time per phase of RLFTLearner.step at rl.batch_size, on rollouts sampled in-process."""
+    from learner.learner import RLFTLearner, frozen_copy, reset_value_head, rollouts_to_batch
+    from learner.rlft import rlft_config
+    from magnified.planner import ModelPlanner
+    from magnified.rewards import Reward
+    from magnified.scoring import collect_rollouts
+    from sim.womd import SceneDataset
+
+    policy, tokenizer, ckpt_cfg, _ = load_checkpoint(ckpt)  # on the device the learner picks (CUDA, else CPU)
+    cfg = rlft_config(ckpt_cfg, load_config(config))  # as the learner process builds it
+    reset_value_head(policy)
+    reference = frozen_copy(load_checkpoint(ckpt, device=policy.device)[0])
+    b, per_scene = cfg.rl.batch_size, cfg.actor.samples_per_scene
+    dataset = SceneDataset(scenes)
+    picks = [i % len(dataset) for i in range(math.ceil(b / per_scene))]
+    planner = ModelPlanner(policy, tokenizer, cfg)
+    t = time.perf_counter()
+    rollouts = collect_rollouts(planner, Reward(cfg.reward), [dataset[i] for i in picks],
+                                samples_per_scene=per_scene, run="bench", actor_id="bench-0", policy_version=0,
+                                seed=0, generator=torch.Generator().manual_seed(0))[:b]
+    sample_s = time.perf_counter() - t
+    batch = rollouts_to_batch(rollouts, tokenizer.pad_id)
+    learner = RLFTLearner(policy, reference, cfg)
+    learner.step(batch)  # warm-up
+    phases = ("time_reference_s", "time_forward_s", "time_loss_s", "time_backward_s")
+    rows, totals = [], []
+    for _ in range(steps):
+        t = time.perf_counter()
+        stats = learner.step(batch)
+        totals.append(time.perf_counter() - t)
+        rows.append([stats[p] for p in phases])
+    mean = {p: statistics.mean(r[i] for r in rows) for i, p in enumerate(phases)}
+    return {"batch": b, "output_tokens": int(batch.mask.sum()), "prompt_tokens": int(batch.prompt_mask.sum()),
+            "params_m": sum(p.numel() for p in policy.parameters()) / 1e6, "sample_s": sample_s,
+            "device": str(policy.device),
+            "step_s": statistics.mean(totals), **mean}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--config", default="configs/default.toml", help="learner/actor config (rl, actor sections)")
+    p.add_argument("--ckpt", default=None, help="SFT checkpoint (default: newest under runs/sft, else a tiny one)")
+    p.add_argument("--scenes", default=None, help="scene glob (default: data/synthetic/train/* if present)")
+    p.add_argument("--steps", type=int, default=10, help="learner steps per distributed run")
+    p.add_argument("--warmup", type=int, default=2, help="first learner steps left out of the rate (and any before the last actor joined)")
+    p.add_argument("--split-steps", type=int, default=10, help="timed in-process learner steps")
+    p.add_argument("--trials", type=int, default=2, help="runs per actor count, in ABBA order; the median is reported")
+    p.add_argument("--timeout", type=float, default=300.0, help="[s] per distributed run")
+    args = p.parse_args()
+    torch.set_num_threads(1)  # as OMP_NUM_THREADS=1 in the learner process
+    config = str(Path(args.config).resolve())
+    with tempfile.TemporaryDirectory(prefix="bench_rlft_") as d:
+        tmp = Path(d)
+        ckpt, scenes = (Path(args.ckpt) if args.ckpt else latest_checkpoint(ROOT / "runs" / "sft")), None
+        if ckpt is None:
+            ckpt, scenes = tiny_checkpoint(tmp)
+        elif not (ckpt / "state.json").is_file():
+            sys.exit(f"--ckpt {ckpt}: not a checkpoint directory (no state.json)")
+        if args.scenes:
+            scenes = args.scenes
+        elif DEFAULT_SCENES.is_dir() and any(DEFAULT_SCENES.iterdir()):
+            scenes = str(DEFAULT_SCENES / "*")
+        elif scenes is None:
+            sys.exit(f"no scenes: pass --scenes, or make {DEFAULT_SCENES} with `python -m sim.make_scenes`")
+        print(f"checkpoint {ckpt}; scenes {scenes}; config {args.config}; {os.cpu_count()} CPUs", flush=True)
+
+        runs: dict[int, list[dict]] = {1: [], 2: []}
+        for trial in range(args.trials):
+            for k in ((1, 2) if trial % 2 == 0 else (2, 1)):  # ABBA order: drift in the machine's load cancels
+                load = os.getloadavg()[0]
+                r = distributed_run(config, ckpt, scenes, k, args.steps, args.warmup, tmp / f"t{trial}", args.timeout)
+                runs[k].append(r)
+                print(f"trial {trial}, {k} actor(s): {r['rollouts_per_s']:.2f} rollouts/s trained (steps "
+                      f"{r['start']}..{r['steps']}, batch {r['batch']}, {r['window_s']:.1f} s), "
+                      f"{r['received_per_s']:.2f}/s incl. {r['dropped_stale']} stale-dropped; created-span "
+                      f"{r['created_span_per_s']:.2f}/s; actor logs {sum(r['actor_reported_per_s'].values()):.2f}/s; "
+                      f"per actor {r['per_actor']}; versions {r['versions'][0]}..{r['versions'][1]}; "
+                      f"whole run {r['wall_s']:.0f} s; load {load:.1f} -> {os.getloadavg()[0]:.1f}", flush=True)
+
+        s = time_split(config, ckpt, scenes, args.split_steps)
+        names = {"time_reference_s": "reference (frozen pi_ref forward)", "time_forward_s": "policy forward + value head",
+                 "time_loss_s": "loss (PG + KL + value)", "time_backward_s": "backward + clip + AdamW step"}
+        print(f"learner step, batch {s['batch']} ({s['prompt_tokens']} prompt + {s['output_tokens']} output tokens, "
+              f"{s['params_m']:.2f} M params, {s['device']}, 1 thread): {s['step_s']:.3f} s/step "
+              f"(-> at most {s['batch'] / s['step_s']:.1f} rollouts/s); sampling the batch took {s['sample_s']:.2f} s")
+        for key, label in names.items():
+            print(f"  {label:36s} {s[key] * 1e3:8.1f} ms  {s[key] / s['step_s']:6.1%}")
+
+    one, two = (statistics.median(r["rollouts_per_s"] for r in runs[k]) for k in (1, 2))
+    print(f"median of {args.trials} trial(s): 1 actor {one:.2f} rollouts/s, 2 actors {two:.2f} rollouts/s, "
+          f"ratio {two / one:.3f}")
+    print(json.dumps({"name": "rlft_rollouts_per_s_2_actors", "value": round(two, 3), "unit": "rollouts/s",
+                      "baseline": "1 actor process, same learner and config", "baseline_value": round(one, 3),
+                      "ratio": round(two / one, 3)}))
+
+
+if __name__ == "__main__":
+    main()
