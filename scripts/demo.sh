@@ -22,11 +22,13 @@ fi
 python -m sim.scenes info 'data/synthetic/eval/*' | tail -n 3
 
 say "2/5 SFT -> $DEMO/sft"
-python -m learner --stage sft --out "$DEMO/sft" --resume "$@"
+resume=(); ls -d "$DEMO"/sft/checkpoints/step_* >/dev/null 2>&1 && resume=(--resume)
+python -m learner --stage sft --out "$DEMO/sft" "${resume[@]}" "$@"
 
 say "3/5 RLFT: python -m learner + python -m actors --n 2 -> $DEMO/rlft"
 SFT_CKPT=$(ls -d "$DEMO"/sft/checkpoints/step_* | sort | tail -n 1)
-python -m learner --stage rlft --init "$SFT_CKPT" --out "$DEMO/rlft" --resume "$@" &
+resume=(); ls -d "$DEMO"/rlft/checkpoints/step_* >/dev/null 2>&1 && resume=(--resume)
+python -m learner --stage rlft --init "$SFT_CKPT" --out "$DEMO/rlft" "${resume[@]}" "$@" &
 learner_pid=$!
 trap 'kill $learner_pid 2>/dev/null || true; kill $actors_pid 2>/dev/null || true' EXIT
 python -m actors --n 2 "$@" 2> >(grep --line-buffered -E "joined|stop|rollouts \(" >&2) &
