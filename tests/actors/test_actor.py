@@ -1,0 +1,25 @@
+"""Actor helpers: scene shards and the command line (the full loop runs in tests/learner/test_rlft_processes.py)."""
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from actors.actor import scene_shard
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_shards_partition_the_scenes():
+    shards = [scene_shard(10, i, 3) for i in range(3)]
+    assert sorted(np.concatenate(shards).tolist()) == list(range(10))
+    assert not set(shards[0]) & set(shards[1])
+    # More actors than scenes: every actor still samples from all scenes.
+    assert scene_shard(2, 5, 8).tolist() == [0, 1]
+
+
+def test_cli_help_documents_every_flag():
+    out = subprocess.run([sys.executable, "-m", "actors", "--help"], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0
+    for flag in ("--n", "--scenes", "--run", "--config", "--set"):
+        assert flag in out.stdout
