@@ -114,8 +114,8 @@ def distributed_run(config: str, ckpt: Path, scenes: str, n_actors: int, steps: 
     reader.start()
     actors = None
     try:
-        # An actor that asks for weights before the learner serves its first version exits with
-        # WeightsRefused ("the learner has no weights yet"), so the actors start after that.
+        # The actors start once the learner serves its first weights, so neither count's window holds
+        # refused early pulls ("the learner has no weights yet") and the actors' 1 s retry waits.
         while not serving.wait(0.2):
             if learner.poll() is not None or time.monotonic() - started > timeout_s:
                 reader.join(5)
