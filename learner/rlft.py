@@ -119,6 +119,7 @@ class RLFTWorker:
         from tqdm import tqdm
 
         endpoint.publish_weights(self.weights(), self.version)
+        self.wait_for_actors(endpoint)
         bar = tqdm(total=self.max_steps, initial=self.step, desc="rlft", unit="step", dynamic_ncols=True)
         started, last = time.monotonic(), time.monotonic()
         while self.step < self.max_steps and not self.stop_requested:
@@ -148,6 +149,16 @@ class RLFTWorker:
             self.save()
         log.info("trained %d steps in %.0f s on %d rollouts from %d actors", self.step, time.monotonic() - started,
                  self.rollouts_seen, len(self.actors_seen))
+
+    def wait_for_actors(self, endpoint) -> None:
+        """Hold the first step until rl.min_actors actors are live (their rollouts queue up meanwhile)."""
+        need, last_log = self.cfg.rl.min_actors, 0.0
+        while len(endpoint.live_actors()) < need and not self.stop_requested:
+            if time.monotonic() - last_log > 10:
+                log.info("waiting for %d live actors (have %d)", need, len(endpoint.live_actors()))
+                last_log = time.monotonic()
+            endpoint.publish_status(self.status(endpoint, stop=False))
+            time.sleep(0.2)
 
     def status(self, endpoint, stop: bool) -> dict:
         return {"run": self.run, "step": self.step, "policy_version": self.version, "stop": stop,

@@ -145,6 +145,7 @@ class RLConfig:
     sync_every: int = _f(1, "publish weights every N steps")
     ckpt_every: int = _f(50, "steps between checkpoints")
     queue_size: int = _f(256, "bounded intake queue [rollouts]")
+    min_actors: int = _f(1, "live actors the learner waits for before its first step")
     seed: int = _f(0, "learner seed")
 
     def __post_init__(self) -> None:

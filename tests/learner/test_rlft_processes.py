@@ -95,7 +95,7 @@ def test_learner_and_two_actors_train_and_archive(tiny_run, tmp_path):
     root, init = tiny_run
     port = free_port()
     out = tmp_path / "rlft"
-    learner = start_learner(root, init, out, port, 6)
+    learner = start_learner(root, init, out, port, 10, "--set", "rl.min_actors=2")
     actors = start_actors(root, port)
     try:
         log = finish(learner, 240)
@@ -106,7 +106,7 @@ def test_learner_and_two_actors_train_and_archive(tiny_run, tmp_path):
     assert actors.returncode == 0, actors_log[-3000:]
     assert "the learner says stop" in actors_log
     rollouts = list(iter_archive(out / "rollouts"))
-    assert len(rollouts) >= 6 * 4  # 6 steps of batch 4 (tiny config)
+    assert len(rollouts) >= 10 * 4  # 10 steps of batch 4 (tiny config)
     assert len({r.actor_id for r in rollouts}) == 2, "trained on rollouts from both actors"
     versions = [r.policy_version for r in rollouts]
     assert max(versions) > min(versions) == 0, "the versions stamped in rollouts increase"
@@ -115,7 +115,7 @@ def test_learner_and_two_actors_train_and_archive(tiny_run, tmp_path):
         assert r.policy_version >= per_actor.get(r.actor_id, 0), "one actor's versions never go backwards"
         per_actor[r.actor_id] = r.policy_version
     state = read_state(latest_checkpoint(out))
-    assert state["step"] == 6 and state["policy_version"] == 6
+    assert state["step"] == 10 and state["policy_version"] == 10
     assert list((out / "tb").glob("events.out.tfevents.*")), "TensorBoard events written"
 
 
