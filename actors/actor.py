@@ -9,6 +9,7 @@ import time
 import numpy as np
 import torch
 
+from magnified.checkpoint import load_state_tensors
 from magnified.config import Config
 from magnified.planner import ModelPlanner
 from magnified.rewards import Reward
@@ -48,7 +49,7 @@ class Actor:
             self.reward = Reward(wcfg.reward)
         else:
             state, _, _, _ = unpack_weights(blob)
-            self.planner.policy.load_state_dict(state)
+            load_state_tensors(self.planner.policy, state)
         self.version = version
 
     def iteration(self) -> int:

@@ -26,7 +26,6 @@ from magnified.scene import Scene
 from magnified.tokenizer import build_tokenizer
 from magnified.trajectory_text import decode_plan, upsample
 
-DEFAULT_EMA_DECAY = 0.99  # until SFTConfig has `ema_decay`; 0 turns the weight average off
 EVAL_KEYS = ("ade_3s", "ade_5s", "ade_8s", "fde_3s", "fde_5s", "fde_8s", "parse_failure_rate")
 
 
@@ -221,7 +220,7 @@ class WeightAverage:
 
 
 def ema_decay(cfg: Config) -> float:
-    return float(getattr(cfg.sft, "ema_decay", DEFAULT_EMA_DECAY))
+    return float(cfg.sft.ema_decay)
 
 
 @dataclass

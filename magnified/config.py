@@ -108,6 +108,7 @@ class SFTConfig:
     eval_scenes: int = _f(64, "held-out scenes per periodic evaluation")
     ckpt_every: int = _f(500, "steps between checkpoints")
     num_workers: int = _f(1, "data-loading worker processes")
+    ema_decay: float = _f(0.99, "exponential moving average of the weights that SFT evaluates and saves; 0 = off")
     time_index_jitter: int = _f(0, "random shift of the current time index for augmentation [steps]")
     seed: int = _f(0, "training seed")
 

@@ -8,6 +8,7 @@ import torch
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
+from magnified.checkpoint import state_tensors
 from magnified.config import Config, load_config, to_toml
 from magnified.weights_integrity import WeightsRefused, safetensors_header
 
@@ -18,7 +19,7 @@ def pack_weights(policy: torch.nn.Module, tokenizer, cfg: Config, version: int) 
     with tempfile.TemporaryDirectory() as tmp:
         tokenizer.save(tmp)
         tok_json = (Path(tmp) / "tokenizer.json").read_text()
-    state = {k: v.detach().to("cpu").contiguous() for k, v in policy.state_dict().items()}
+    state = state_tensors(policy)  # tied tensors (an HF LM head) kept once, as safetensors requires
     meta = {"config_toml": to_toml(cfg), "tokenizer_json": tok_json, "policy_version": str(int(version)),
             "format": "magnified-weights-1"}
     return st_save(state, metadata=meta)
@@ -46,6 +47,7 @@ def unpack_weights(blob: bytes) -> tuple[dict[str, torch.Tensor], Config, str, i
 
 def policy_from_weights(blob: bytes, device: str | None = None):
     """(policy, tokenizer, cfg, version) rebuilt from a pack_weights blob."""
+    from magnified.checkpoint import load_state_tensors
     from magnified.policy import build_policy, pick_device
     from magnified.tokenizer import load_tokenizer
 
@@ -54,7 +56,7 @@ def policy_from_weights(blob: bytes, device: str | None = None):
         (Path(tmp) / "tokenizer.json").write_text(tok_json)
         tokenizer = load_tokenizer(tmp)
     policy = build_policy(cfg, tokenizer)
-    policy.load_state_dict(state)
+    load_state_tensors(policy, state)
     policy.to(device or pick_device())
     policy.eval()
     return policy, tokenizer, cfg, version
