@@ -24,7 +24,8 @@ from magnified.policy import Policy, build_policy, pick_device, sft_loss
 from magnified.route import with_route
 from magnified.scene import Scene
 from magnified.tokenizer import build_tokenizer
-from magnified.trajectory_text import decode_plan, upsample
+from magnified.planner import ModelPlanner
+from magnified.trajectory_text import upsample
 
 EVAL_KEYS = ("ade_3s", "ade_5s", "ade_8s", "fde_3s", "fde_5s", "fde_8s", "parse_failure_rate")
 
@@ -129,13 +130,6 @@ def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str,
 # ----------------------------------------------------------------------------- open-loop eval
 
 
-def hold_last(xy: np.ndarray, n: int) -> np.ndarray:
-    """(K, 2) parsed waypoints -> (n, 2), padded by holding the last one (the origin if K = 0)."""
-    xy = np.asarray(xy, np.float64).reshape(-1, 2)[:n]
-    last = xy[-1] if len(xy) else np.zeros(2)
-    return np.concatenate([xy, np.repeat(last[None], n - len(xy), axis=0)])
-
-
 def _score(plans_out_hz: list[np.ndarray], scenes: list[Scene], cfg: Config) -> dict[str, np.ndarray]:
     """ADE/FDE at 3/5/8 s of plans (N, 2) at output_hz against each scene's log at sim_hz."""
     tr = cfg.trajectory
@@ -149,19 +143,10 @@ def _score(plans_out_hz: list[np.ndarray], scenes: list[Scene], cfg: Config) -> 
 
 @torch.no_grad()
 def plan_greedy(policy: Policy, tokenizer: Any, cfg: Config, scenes: list[Scene]) -> tuple[list[np.ndarray], list[bool]]:
-    """Greedy plans (N, 2) at output_hz and parse success for `scenes` (one batch)."""
-    batch = to_device(Collate(tokenizer.pad_id)([make_example(s, cfg, tokenizer) for s in scenes]), policy.device)
-    out = policy.sample(batch["images"], batch["prompt_ids"], batch["prompt_mask"],
-                        max_new_tokens=cfg.model.max_output_tokens, greedy=True)
-    tokens, mask = out.tokens.cpu().numpy(), out.mask.cpu().numpy()
-    n = cfg.trajectory.num_waypoints
-    plans, ok = [], []
-    for row, keep in zip(tokens, mask):
-        ids = [int(t) for t in row[keep] if t != tokenizer.eos_id]
-        decoded = decode_plan(tokenizer.decode(ids), n)
-        plans.append(hold_last(decoded.xy, n))
-        ok.append(decoded.ok)
-    return plans, ok
+    """Greedy plans (N, 2) at output_hz and parse success for `scenes` (one batch), through the planner
+    the actors and the evaluator use."""
+    results = ModelPlanner(policy, tokenizer, cfg).plan(scenes, greedy=True)
+    return [r.xy for r in results], [r.parse_ok for r in results]
 
 
 def constant_velocity_plans(scenes: list[Scene], cfg: Config) -> list[np.ndarray]:
