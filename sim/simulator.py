@@ -151,18 +151,20 @@ def step(state: SimState, ego_action: np.ndarray) -> SimState:
     return dataclasses.replace(state, timestep=t1, idm=idm, **cols)
 
 
-def _remaining_route(route: Route, ego_xy: np.ndarray) -> Route:
-    """The route after its point nearest the ego: what is still ahead (log-derived, never re-planned)."""
-    if not route.valid.any():
-        return route
-    d = np.where(route.valid, np.linalg.norm(route.xy - ego_xy, axis=-1), np.inf)
-    nearest = int(d.argmin())
-    return Route(route.xy[nearest + 1:].copy(), route.valid[nearest + 1:].copy())
+def _remaining_route(route: Route, steps_done: int) -> Route:
+    """The route from the current step on: route point k is where the log is k + 1 steps after now.
+
+    The route is time-indexed (magnified.route.build_route: one point per 10 Hz step after t0), and
+    the model learned to read it that way, so the closed loop drops the steps already simulated
+    rather than cutting it spatially at the ego: a spatial cut shifts every point's timing.
+    """
+    k = max(int(steps_done), 0)
+    return Route(route.xy[k:].copy(), route.valid[k:].copy())
 
 
 def observe(state: SimState) -> Scene:
     """The Scene the policy sees now, in the world frame: the SIMULATED history up to the current step
-    (future steps invalid), the log's map, lights and route (the part still ahead of the ego)."""
+    (future steps invalid), the log's map, lights and route (from the current step on)."""
     log, total, t = state.log, state.x.shape[1], state.timestep
     tr = log.tracks
     valid = state.valid.copy()
@@ -185,8 +187,7 @@ def observe(state: SimState) -> Scene:
                                np.concatenate([lights.state, np.repeat(lights.state[-1:], n, 0)]),
                                np.concatenate([lights.stop_xy, np.repeat(lights.stop_xy[-1:], n, 0)]),
                                np.concatenate([lights.valid, np.zeros((n,) + lights.valid.shape[1:], bool)]))
-    ego_xy = np.array([state.x[state.sdc, t], state.y[state.sdc, t]])
-    route = None if log.route is None else _remaining_route(log.route, ego_xy)
+    route = None if log.route is None else _remaining_route(log.route, t - log.current_time_index)
     return dataclasses.replace(log, timestamps_s=stamps, current_time_index=t, tracks=tracks,
                                traffic_lights=lights, route=route)
 

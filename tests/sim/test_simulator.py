@@ -71,9 +71,11 @@ def test_observe_shows_the_simulated_history_not_the_log(scene):
     assert np.linalg.norm(scene.sdc_xy[t] - pose[:2]) > 4.0  # the log is elsewhere
     assert not obs.tracks.valid[:, t + 1:].any()  # no future leaks
     np.testing.assert_allclose(obs.tracks.xy[1:, t], scene.tracks.xy[1:, t])
-    # The route keeps only what is ahead of the simulated ego, and it comes from the log.
+    # The route comes from the log and stays time-indexed: the 5 simulated steps are dropped.
     ahead = obs.in_ego_frame().route
     assert ahead.valid.any() and np.all(ahead.xy[ahead.valid][:, 0] > 0)
+    log_route = simulator.reset(scene).log.route
+    np.testing.assert_array_equal(obs.route.xy, log_route.xy[5:])
     # The shared model inputs work unchanged on it.
     raster = render(obs, cfg.raster)
     assert raster.shape == (cfg.raster.raster_px, cfg.raster.raster_px, 3) and raster[..., 1].any()
