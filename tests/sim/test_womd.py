@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import dataclasses
 import multiprocessing
-import pickle
 import struct
 
 import numpy as np
@@ -326,6 +325,10 @@ def _read_ids(ds: SceneDataset, indices: list[int]) -> list[str]:
     return [ds[i].scenario_id for i in indices]
 
 
+def _len_and_ids(ds: SceneDataset, indices: list[int]) -> tuple[int, list[str]]:
+    return len(ds), _read_ids(ds, indices)
+
+
 def test_dataset_works_after_fork_and_pickles(tmp_path):
     rng = np.random.default_rng(6)
     write_scenes(tmp_path / "s.tfrecord", [random_scene(rng, num_tracks=2, num_steps=11, scenario_id=f"p{i}")
@@ -335,5 +338,7 @@ def test_dataset_works_after_fork_and_pickles(tmp_path):
     with multiprocessing.get_context("fork").Pool(2) as pool:
         got = pool.starmap(_read_ids, [(ds, [3, 0]), (ds, [2, 1])])
     assert got == [["p3", "p0"], ["p2", "p1"]]
-    clone = pickle.loads(pickle.dumps(ds))  # what a spawned worker receives
-    assert len(clone) == 4 and clone[3].scenario_id == "p3"
+    # A spawned worker receives the dataset the way multiprocessing sends it to a fresh interpreter.
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        got = pool.starmap(_len_and_ids, [(ds, [3])])
+    assert got == [(4, ["p3"])]
