@@ -33,9 +33,10 @@ def main() -> None:
     p.add_argument("--target-tokens", type=int, default=81, help="16 waypoints x 5 tokens + EOS")
     p.add_argument("--steps", type=int, default=8)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override, repeatable")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    cfg = load_config(args.config)
+    cfg = load_config(args.config, args.set)
     tok = build_tokenizer(cfg.tokenizer)
     B = args.batch or cfg.sft.batch_size
     torch.manual_seed(0)

@@ -23,6 +23,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint under RUN")
     p.add_argument("--max-steps", type=int, default=None, help="stop after this (absolute) step")
     p.add_argument("--init", default=None, metavar="CKPT", help=f"initial weights (rlft default: newest under {SFT_RUN})")
+    p.add_argument("--serial", action="store_true",
+                   help="rlft: sample rollouts in this process instead of serving `python -m actors` (no network)")
     p.add_argument("--help-config", action="store_true", help="list every config key with its default and meaning")
     return p.parse_args(argv)
 

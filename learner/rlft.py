@@ -1,6 +1,7 @@
 """The RLFT learner process: intake rollouts over Zenoh, train, publish weights, checkpoint, archive."""
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -196,6 +197,7 @@ def main(args, cli_cfg: Config) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s", datefmt="%H:%M:%S")
     out = Path(args.out or "runs/rlft")
+    torch.manual_seed(cli_cfg.rl.seed)  # the fresh value head's initialisation
     worker = RLFTWorker(cli_cfg, find_init(getattr(args, "init", None)), out, bool(args.resume), args.max_steps)
     torch.manual_seed(worker.cfg.rl.seed + worker.step)
 
@@ -208,16 +210,27 @@ def main(args, cli_cfg: Config) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(to_dict(worker.cfg), indent=1))
     limits = RolloutLimits.from_config(worker.cfg, worker.tokenizer.vocab_size)
-    log.info("run %r: learner listening on %s, init %s", worker.run, ", ".join(cli_cfg.transport.listen), worker.init)
-    with open_session(worker.cfg.transport, "learner") as session, \
-            LearnerEndpoint(session, worker.run, limits=limits, queue_size=worker.cfg.rl.queue_size) as endpoint, \
-            ArchiveWriter(out, to_dict(worker.cfg)) as archive, \
-            SummaryWriter(str(out / "tb")) as writer:
+    with contextlib.ExitStack() as stack:
+        if getattr(args, "serial", False):
+            from learner.serial import SerialEndpoint
+            from sim.womd import SceneDataset
+
+            log.info("run %r: serial learner (actor in this process), init %s", worker.run, worker.init)
+            endpoint = stack.enter_context(SerialEndpoint(worker, SceneDataset(args.scenes or worker.cfg.data.train_glob)))
+        else:
+            log.info("run %r: learner listening on %s, init %s", worker.run, ", ".join(cli_cfg.transport.listen),
+                     worker.init)
+            session = stack.enter_context(open_session(worker.cfg.transport, "learner"))
+            endpoint = stack.enter_context(
+                LearnerEndpoint(session, worker.run, limits=limits, queue_size=worker.cfg.rl.queue_size))
+        archive = stack.enter_context(ArchiveWriter(out, to_dict(worker.cfg)))
+        writer = stack.enter_context(SummaryWriter(str(out / "tb")))
         try:
             worker.train(endpoint, archive, writer)
         finally:
             endpoint.publish_status(worker.status(endpoint, stop=True))
-            time.sleep(1.0)  # let actors see the stop flag before the session closes
+            if not getattr(args, "serial", False):
+                time.sleep(1.0)  # let actors see the stop flag before the session closes
         log.info("rejected messages: %s; stale rollouts dropped: %d", dict(endpoint.rejected()),
                  worker.staleness.dropped)
     return 0

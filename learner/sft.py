@@ -52,6 +52,9 @@ class SFTData(torch.utils.data.Dataset):
         if self.num_scenes == 0:
             raise ValueError("SFT needs at least one training scene")
         self._perms: dict[int, np.ndarray] = {}
+        # Without jitter a scene always makes the same example: keep them (in each worker), up to cache_mb.
+        self._cache: dict[int, Any] = {}
+        self._cache_bytes = 0
 
     def scene_index(self, position: int) -> int:
         epoch, i = divmod(int(position), self.num_scenes)
@@ -63,11 +66,19 @@ class SFTData(torch.utils.data.Dataset):
         return self.num_scenes
 
     def __getitem__(self, position: int):
-        scene = self.scenes[self.scene_index(position)]
+        index = self.scene_index(position)
         jitter = self.cfg.sft.time_index_jitter
         if jitter > 0:
-            scene = jittered(scene, np.random.default_rng([self.cfg.sft.seed, 1, int(position)]), jitter)
-        return make_example(scene, self.cfg, self.tokenizer)
+            scene = jittered(self.scenes[index], np.random.default_rng([self.cfg.sft.seed, 1, int(position)]), jitter)
+            return make_example(scene, self.cfg, self.tokenizer)
+        if index in self._cache:
+            return self._cache[index]
+        example = make_example(self.scenes[index], self.cfg, self.tokenizer)
+        size = example.raster.nbytes + 8 * (len(example.prompt_ids) + len(example.target_ids)) + 1024
+        if self._cache_bytes + size <= self.cfg.sft.cache_mb * 2 ** 20:
+            self._cache[index] = example
+            self._cache_bytes += size
+        return example
 
 
 def jittered(scene: Scene, rng: np.random.Generator, jitter: int) -> Scene:

@@ -110,6 +110,7 @@ class SFTConfig:
     num_workers: int = _f(1, "data-loading worker processes")
     ema_decay: float = _f(0.99, "exponential moving average of the weights that SFT evaluates and saves; 0 = off")
     time_index_jitter: int = _f(0, "random shift of the current time index for augmentation [steps]")
+    cache_mb: int = _f(1024, "without jitter, each loader worker keeps made examples up to this size [MiB]; 0 = off")
     seed: int = _f(0, "training seed")
 
 

@@ -71,6 +71,27 @@ def test_data_order_is_seeded_and_covers_each_epoch(scenes):
     assert data[5].scenario_id == again[5].scenario_id
 
 
+def test_example_cache_returns_the_made_examples_within_its_cap(scenes):
+    cfg = load_config(TINY)
+    tok = build_tokenizer(cfg.tokenizer)
+    plain = SFTData(SceneDataset(scenes[0]), load_config(TINY, ["sft.cache_mb=0"]), tok)
+    cached = SFTData(SceneDataset(scenes[0]), cfg, tok)
+    n = cached.num_scenes
+    for p in list(range(n)) + list(range(n, 2 * n)):
+        a, b = plain[p], cached[p]
+        assert a.scenario_id == b.scenario_id and np.array_equal(a.raster, b.raster)
+        assert np.array_equal(a.prompt_ids, b.prompt_ids) and np.array_equal(a.target_ids, b.target_ids)
+    assert len(cached._cache) == n and not plain._cache
+    later = next(p for p in range(2 * n, 3 * n) if cached.scene_index(p) == cached.scene_index(0))
+    assert cached[later] is cached[0]  # the same scene in a later epoch is served from the cache
+    one = max(e.raster.nbytes for e in cached._cache.values()) + 4096
+    capped = SFTData(SceneDataset(scenes[0]), cfg, tok)
+    capped._cache_bytes = cfg.sft.cache_mb * 2 ** 20 - one  # room for exactly one more example
+    for p in range(n):
+        capped[p]
+    assert len(capped._cache) == 1
+
+
 def fixed_batch_loss(policy, cfg, tok, glob):
     ds = SceneDataset(glob)
     b = {k: torch.from_numpy(v) for k, v in collate([make_example(ds[i], cfg, tok) for i in range(8)], tok.pad_id).items()}

@@ -1,0 +1,77 @@
+"""Serial RLFT: the actor runs inside the learner process (`python -m learner --serial`).
+
+The learner's endpoint interface (publish_weights, take, live_actors, ...) served in-process: `take`
+samples fresh rollouts with the learner's current weights through the same `collect_rollouts` path as
+the actor processes, so every batch is on-policy (lag 0) and no network is involved. This is for a
+single machine, debugging, and the experiment grid of `python -m magnified.reproduce`; the distributed
+path (learner + `python -m actors`) trains the same loss on the same rollouts.
+"""
+from __future__ import annotations
+
+import math
+from collections import Counter
+
+import numpy as np
+import torch
+
+from magnified.planner import ModelPlanner
+from magnified.rewards import Reward
+from magnified.rollout import RolloutData
+from magnified.scoring import collect_rollouts
+
+ACTOR_ID = "serial"
+
+
+class SerialEndpoint:
+    """Rollouts made on demand by the learner's own policy; the sampling stream depends only on
+    (actor.seed, learner step), so a resumed run samples what the uninterrupted one would have."""
+
+    def __init__(self, worker, dataset) -> None:
+        self.worker, self.dataset = worker, dataset
+        self.cfg = worker.cfg
+        self.planner = ModelPlanner(worker.learner.policy, worker.tokenizer, worker.cfg)
+        self.reward = Reward(worker.cfg.reward)
+        self.version = -1
+        self.made = 0
+
+    def publish_weights(self, blob: bytes, version: int) -> None:
+        """The weights are the learner's own tensors: only the version moves."""
+        self.version = version
+
+    def take(self, n: int, timeout_s: float = 1.0) -> list[RolloutData]:
+        """n fresh rollouts: ceil(n / samples_per_scene) scenes, samples_per_scene plans each."""
+        per_scene = max(1, self.cfg.actor.samples_per_scene)
+        step = self.worker.step
+        seed = self.cfg.actor.seed
+        rng = np.random.default_rng([seed, step])
+        picks = rng.choice(len(self.dataset), size=math.ceil(n / per_scene))
+        generator = torch.Generator(device=self.planner.policy.device).manual_seed(int(rng.integers(2 ** 62)))
+        policy = self.planner.policy
+        was_training = policy.training
+        policy.eval()
+        try:
+            rollouts = collect_rollouts(self.planner, self.reward, [self.dataset[int(i)] for i in picks],
+                                        samples_per_scene=per_scene, run=self.worker.run, actor_id=ACTOR_ID,
+                                        policy_version=self.version, seed=seed, generator=generator)
+        finally:
+            policy.train(was_training)
+        self.made += len(rollouts)
+        return rollouts[:n]
+
+    def live_actors(self) -> list[str]:
+        return [ACTOR_ID]
+
+    def queue_depth(self) -> int:
+        return 0
+
+    def rejected(self) -> Counter[str]:
+        return Counter()
+
+    def publish_status(self, status: dict) -> None:
+        """Nobody listens in serial mode."""
+
+    def __enter__(self) -> "SerialEndpoint":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        return None

@@ -1,0 +1,68 @@
+"""Serial RLFT (`python -m learner --serial`): the actor inside the learner process, a real subprocess run."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from safetensors.numpy import load_file
+
+from magnified.archive import iter_archive
+from magnified.checkpoint import latest_checkpoint, read_state
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = str(ROOT / "configs" / "tiny.toml")
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+
+
+def run(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    proc = subprocess.run([sys.executable, *args], env=ENV, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("serial")
+    for split, n, seed in (("train", 12, 3), ("eval", 4, 4)):
+        run("-m", "sim.make_scenes", "--config", TINY, "--out", str(root / split), "--num-scenes", str(n),
+            "--seed", str(seed))
+    run("-m", "learner", "--stage", "sft", "--config", TINY, "--scenes", str(root / "train" / "*"),
+        "--eval-scenes", str(root / "eval" / "*"), "--out", str(root / "sft"), "--max-steps", "2")
+    return root, latest_checkpoint(root / "sft")
+
+
+def serial(root, init, out, steps: int, *extra: str) -> subprocess.CompletedProcess:
+    return run("-m", "learner", "--serial", "--config", TINY, "--init", str(init), "--out", str(out),
+               "--scenes", str(root / "train" / "*"), "--max-steps", str(steps), *extra)
+
+
+def test_serial_rlft_trains_on_policy_and_is_deterministic(tiny, tmp_path):
+    root, init = tiny
+    serial(root, init, tmp_path / "a", 4)
+    serial(root, init, tmp_path / "b", 4)
+    state = read_state(latest_checkpoint(tmp_path / "a"))
+    assert state["step"] == 4 and state["policy_version"] == 4
+    rollouts = list(iter_archive(tmp_path / "a" / "rollouts"))
+    assert len(rollouts) == 4 * 4  # 4 steps of the tiny batch (4)
+    assert {r.actor_id for r in rollouts} == {"serial"}
+    assert [r.policy_version for r in rollouts] == [v for v in range(4) for _ in range(4)], "every batch on-policy"
+    again = list(iter_archive(tmp_path / "b" / "rollouts"))
+    assert [r.output_ids.tolist() for r in again] == [r.output_ids.tolist() for r in rollouts]
+    before = load_file(str(Path(init) / "model.safetensors"))
+    after = load_file(str(latest_checkpoint(tmp_path / "a") / "model.safetensors"))
+    assert any(not np.array_equal(before[k], after[k]) for k in before if k in after), "the policy changed"
+
+
+def test_serial_resume_continues_the_same_run(tiny, tmp_path):
+    root, init = tiny
+    serial(root, init, tmp_path / "full", 4)
+    serial(root, init, tmp_path / "split", 2)
+    serial(root, init, tmp_path / "split", 4, "--resume")
+    assert read_state(latest_checkpoint(tmp_path / "split"))["step"] == 4
+    full = [r.output_ids.tolist() for r in iter_archive(tmp_path / "full" / "rollouts")]
+    split = [r.output_ids.tolist() for r in iter_archive(tmp_path / "split" / "rollouts")]
+    assert split == full, "a resumed serial run samples exactly what the uninterrupted one did"
