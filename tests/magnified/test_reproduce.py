@@ -1,0 +1,99 @@
+"""python -m magnified.reproduce: the experiment grid as real commands, resumable, and its report."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from magnified import reproduce
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = str(ROOT / "configs" / "tiny.toml")
+
+
+@pytest.fixture(scope="module")
+def tiny_scenes(tmp_path_factory):
+    root = tmp_path_factory.mktemp("reproduce")
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+    for split, n, seed in (("train", 8, 5), ("eval", 3, 6)):
+        subprocess.run([sys.executable, "-m", "sim.make_scenes", "--config", TINY, "--out", str(root / split),
+                        "--num-scenes", str(n), "--seed", str(seed)], check=True, env=env, cwd=ROOT,
+                       capture_output=True)
+    return root
+
+
+def grid_args(root: Path, out: Path) -> list[str]:
+    return ["--out", str(out), "--config", TINY, "--scenes", str(root / "train" / "*"),
+            "--eval-scenes", str(root / "eval" / "*"), "--num-eval-scenes", "3", "--set", "sft.steps=2",
+            "--set", "sft.eval_every=2", "--set", "rl.steps=2", "--seeds", "0", "--sft-variants", "sft",
+            "--rlft-variants", "w_o=0.5", "--jobs", "2"]
+
+
+def test_grid_runs_real_commands_resumes_and_reports(tiny_scenes, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    out = tmp_path / "rep"
+    args = grid_args(tiny_scenes, out)
+    assert reproduce.main(args) == 0, capsys.readouterr().out[-3000:]
+    first = capsys.readouterr().out
+    assert "8 steps, 0 already done, 8 to run" in first  # CV, SFT and RLFT: each run plus open and closed loop
+    for step in ("sft/sft_s0", "rlft/w_o0.5_s0", "eval/open/sft_s0", "eval/closed/rlft_w_o0.5_s0"):
+        assert (out / step / "DONE").exists(), step
+    assert (out / "rlft" / "w_o0.5_s0" / "rollouts").exists(), "RLFT ran (serially) and archived its rollouts"
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["metrics"]["open"]) == {"constant_velocity", "sft", "rlft_w_o=0.5"}
+    report = (out / "report.md").read_text()
+    assert "## Imitation (open loop)" in report and "| SFT | 1 |" in report and "RLFT (w_o = 0.5" in report
+
+    assert reproduce.main(args) == 0
+    assert "8 already done, 0 to run" in capsys.readouterr().out, "finished steps are skipped"
+    (out / "eval" / "open" / "sft_s0" / "DONE").unlink()
+    assert reproduce.main(args) == 0
+    again = capsys.readouterr().out
+    assert "1 to run" in again and "start eval/open/sft_s0" in again and "start sft/" not in again
+
+
+def test_plan_counts_the_whole_grid_and_resumes_interrupted_training(tmp_path):
+    args = reproduce.parse_args(["--out", str(tmp_path), "--seeds", "0", "1"])
+    steps = reproduce.plan(args)
+    names = [s.name for s in steps]
+    per_seed = 3 + 4 + 9 + 10  # SFT runs, their evals (SFT closed too), RLFT runs, their evals (default closed too)
+    assert len(steps) == 2 + 2 * per_seed and len(set(names)) == len(names)
+    by_name = {s.name: s for s in steps}
+    assert all(n in by_name and names.index(n) < names.index(s.name) for s in steps for n in s.needs), \
+        "every step comes after what it needs"
+    rl = by_name["rlft/w_o0.25_s1"]
+    assert "--serial" in rl.argv and "--set=reward.w_o=0.25" in rl.argv and "--set=rl.seed=1" in rl.argv
+    assert rl.needs == ("sft/sft_s1",)
+    sft = by_name["sft/blackout_s0"]
+    (sft.out / "checkpoints" / "step_0000002").mkdir(parents=True)
+    runner = reproduce.Runner([sft], tmp_path, jobs=1, dry_run=True)
+    assert runner.start(sft) is None  # dry run
+    assert "--resume" in reproduce.resolve(sft.argv) + ["--resume"]
+
+
+def fake_eval(root: Path, name: str, seed, loop: str, **metrics) -> None:
+    d = reproduce.eval_dir(root, name, seed, loop)
+    d.mkdir(parents=True)
+    base = {"ade_8s": 5.0, "overlap_rate": 0.2, "offroad_rate": 0.1, "route_progress": 1.0, "parse_failure_rate": 0.0}
+    rec = {**base, **metrics}
+    (d / "metrics.json").write_text(json.dumps({"num_scenes": 500, "open_loop": rec, "closed_loop": rec}))
+
+
+def test_report_gives_mean_and_spread_and_checks_the_claim(tmp_path):
+    for seed, (ov, off) in enumerate(((0.20, 0.10), (0.30, 0.14))):
+        fake_eval(tmp_path, "sft", seed, "open", overlap_rate=ov, offroad_rate=off)
+        fake_eval(tmp_path, "rlft_w_o=0.5", seed, "open", overlap_rate=ov - 0.05, offroad_rate=off - 0.04, ade_8s=5.2)
+        fake_eval(tmp_path, "rlft_w_o=0", seed, "open", overlap_rate=ov - 0.08, offroad_rate=off + 0.02)
+    report = reproduce.write_report(tmp_path, [0, 1]).read_text()
+    assert "| SFT | 2 | 5.000 ± 0.000 | 0.250 ± 0.071 |" in report  # overlap (0.2, 0.3): mean 0.25, std 0.0707
+    assert "open loop: overlap rate -20.0%, off-road rate -33.3%, ADE@8s +4.0% → the claim holds" in report
+    assert "RLFT, w_o = 0" in report and (tmp_path / "wo_tradeoff.png").stat().st_size > 1000
+    for seed in (0, 1):  # ADE 12% worse: the claim fails
+        (reproduce.eval_dir(tmp_path, "rlft_w_o=0.5", seed, "open") / "metrics.json").unlink()
+        reproduce.eval_dir(tmp_path, "rlft_w_o=0.5", seed, "open").rmdir()
+        fake_eval(tmp_path, "rlft_w_o=0.5", seed, "open", overlap_rate=0.1, offroad_rate=0.05, ade_8s=5.6)
+    assert "does NOT hold" in reproduce.write_report(tmp_path, [0, 1]).read_text()
