@@ -375,6 +375,73 @@ def write_report(root: Path, seeds: list[int]) -> Path:
     return report
 
 
+# ----------------------------------------------------------------------------- README
+
+
+README_BEGIN = "<!-- results:begin (written by `python -m magnified.reproduce --update-readme`; do not edit by hand) -->"
+README_END = "<!-- results:end -->"
+
+
+def report_body(report: Path, image_dir: Path, prefix: str, docs_link: str) -> list[str]:
+    """A report's lines under a README heading of level 3: its title dropped, headings two levels down,
+    and its images copied to image_dir as prefix_NAME (linked as docs_link/prefix_NAME)."""
+    import re
+    import shutil
+
+    lines = []
+    for line in report.read_text().splitlines():
+        if line.startswith("# "):
+            continue
+        if line.startswith("#"):
+            line = "##" + line
+        for name in re.findall(r"\]\(([^)/]+\.png)\)", line):
+            shutil.copyfile(report.parent / name, image_dir / f"{prefix}_{name}")
+            line = line.replace(f"]({name})", f"]({docs_link}/{prefix}_{name})")
+        lines.append(line)
+    return lines
+
+
+def video_frame(videos: Path, out: Path, at: float = 0.6) -> bool:
+    """The frame `at` of the way through the first MP4 under videos/, saved as a PNG."""
+    import cv2
+
+    for mp4 in sorted(videos.glob("*.mp4")):
+        cap = cv2.VideoCapture(str(mp4))
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        cap.set(cv2.CAP_PROP_POS_FRAMES, max(0, int(n * at)))
+        ok, frame = cap.read()
+        cap.release()
+        if ok:
+            return bool(cv2.imwrite(str(out), frame))
+    return False
+
+
+def update_readme(readme: Path, reproduce_root: Path, demo_root: Path, docs: Path) -> None:
+    """Rewrite the README's generated results block from runs/reproduce/report.md and runs/demo/report.md."""
+    docs.mkdir(parents=True, exist_ok=True)
+    link = docs.relative_to(readme.parent).as_posix() if docs.is_relative_to(readme.parent) else str(docs)
+    block = [README_BEGIN, ""]
+    demo = demo_root / "report.md"
+    if demo.exists():
+        block += ["### The demo (`bash scripts/demo.sh`)", ""] + report_body(demo, docs, "demo", link) + [""]
+        frame = docs / "closed_loop_rlft.png"
+        if video_frame(demo_root / "eval" / "rlft" / "videos", frame):
+            block += ["A closed-loop rollout of the RLFT policy (frame of "
+                      f"`{demo_root}/eval/rlft/videos/*.mp4`):", "", f"![closed-loop RLFT]({link}/{frame.name})", ""]
+    rep = reproduce_root / "report.md"
+    if rep.exists():
+        block += ["### The experiments (`python -m magnified.reproduce`)", ""] + \
+            report_body(rep, docs, "reproduce", link) + [""]
+    block.append(README_END)
+    text = readme.read_text()
+    if README_BEGIN in text and README_END in text:
+        head, rest = text.split(README_BEGIN, 1)
+        tail = rest.split(README_END, 1)[1]
+    else:
+        raise SystemExit(f"error: {readme} has no results block: add the lines\n{README_BEGIN}\n{README_END}")
+    readme.write_text(head + "\n".join(block) + tail)
+
+
 # ----------------------------------------------------------------------------- CLI
 
 
@@ -398,6 +465,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="RLFT cells to run (default: all)")
     p.add_argument("--dry-run", action="store_true", help="print the commands of the unfinished steps and stop")
     p.add_argument("--report-only", action="store_true", help="only (re)write the report from what has finished")
+    p.add_argument("--update-readme", default=None, metavar="README",
+                   help="also rewrite README's generated results block from this report and --demo's")
+    p.add_argument("--demo", default="runs/demo", help="demo run whose report goes into the README (default: runs/demo)")
+    p.add_argument("--docs", default="docs/results", help="where the README's result images go (default: docs/results)")
     args = p.parse_args(argv)
     if "sft" not in args.sft_variants and args.rlft_variants:
         p.error("the RLFT cells start from the default SFT: keep `sft` in --sft-variants")
@@ -416,6 +487,9 @@ def main(argv: list[str] | None = None) -> int:
     report = write_report(root, args.seeds)
     print(report.read_text())
     print(f"wrote {report}, {root / 'results.json'}")
+    if args.update_readme:
+        update_readme(Path(args.update_readme), root, Path(args.demo), Path(args.docs))
+        print(f"updated {args.update_readme} (images in {args.docs})")
     if failed:
         print(f"error: {len(failed)} steps failed or were skipped: {', '.join(failed)}", file=sys.stderr)
         return 1

@@ -255,6 +255,20 @@ def decode_with_limits(payload: bytes, limits: RolloutLimits) -> tuple[list[Roll
     return accepted, rejected
 
 
+def decode_from_key(payload: bytes, limits: RolloutLimits, run: str,
+                    actor_id: str) -> tuple[list[RolloutData], Counter]:
+    """decode_with_limits for a payload that arrived on magnified/<run>/rollouts/<actor_id>.
+
+    A peer may only speak for itself: a rollout whose own run or actor id differs from the key's is rejected
+    as key_mismatch. Never raises on any payload.
+    """
+    rollouts, rejected = decode_with_limits(payload, limits)
+    kept = [r for r in rollouts if r.run == run and r.actor_id == actor_id]
+    if len(kept) < len(rollouts):
+        rejected["key_mismatch"] += len(rollouts) - len(kept)
+    return kept, rejected
+
+
 def _check(ok: bool, reason: str, detail: str) -> None:
     if not ok:
         raise RolloutRejected(reason, detail)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import zenoh
 
-from magnified.rollout import RolloutData, RolloutLimits, decode_with_limits, encode_rollouts, messages
+from magnified.rollout import RolloutData, RolloutLimits, decode_from_key, encode_rollouts, messages
 from magnified.weights_integrity import WeightsRefused, safetensors_header, verify_weights, weights_info
 from magnified.zenoh_session import (ROLES, LearnerNotFound, TransportError, access_control, actor_key,
                                      check_name, find_learner_runs, learner_key, open_session, resolve_run,
@@ -102,11 +102,9 @@ class LearnerEndpoint:
             actor = str(sample.key_expr)[len(self._prefix):]
             size = len(sample.payload)
             if size > self.limits.max_payload_bytes:
-                rollouts, rejected = [], Counter(oversized=1)
+                kept, rejected = [], Counter(oversized=1)
             else:
-                rollouts, rejected = decode_with_limits(sample.payload.to_bytes(), self.limits)
-            kept = [r for r in rollouts if r.actor_id == actor and r.run == self.run]
-            rejected["key_mismatch"] += len(rollouts) - len(kept)  # a rollout must come from its own key
+                kept, rejected = decode_from_key(sample.payload.to_bytes(), self.limits, self.run, actor)
             with self._lock:
                 self._counts.update(messages=1, bytes=size, accepted=len(kept))
                 self._rejected.update({k: v for k, v in rejected.items() if v})

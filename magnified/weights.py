@@ -5,6 +5,7 @@ import tempfile
 from pathlib import Path
 
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
@@ -34,29 +35,38 @@ def read_metadata(blob: bytes) -> dict[str, str]:
 
 
 def unpack_weights(blob: bytes) -> tuple[dict[str, torch.Tensor], Config, str, int]:
-    """(state_dict, config, tokenizer_json, version) from a pack_weights blob."""
+    """(state_dict, config, tokenizer_json, version) from a pack_weights blob; WeightsRefused if it is damaged."""
     meta = read_metadata(blob)
-    with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
-        f.write(meta["config_toml"])
     try:
-        cfg = load_config(f.name)
-    finally:
-        Path(f.name).unlink(missing_ok=True)
-    return st_load(blob), cfg, meta["tokenizer_json"], int(meta["policy_version"])
+        cfg = _config_from_toml(meta["config_toml"])
+        return st_load(blob), cfg, meta["tokenizer_json"], int(meta["policy_version"])
+    except (KeyError, ValueError, SafetensorError) as e:  # ValueError: ConfigError, UnicodeError, a bad int
+        raise WeightsRefused(f"weights blob is damaged ({type(e).__name__}: {e})") from None
+
+
+def _config_from_toml(text: str) -> Config:
+    """load_config of TOML text (load_config reads files)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "config.toml"
+        path.write_text(text, encoding="utf-8")
+        return load_config(path)
 
 
 def policy_from_weights(blob: bytes, device: str | None = None):
-    """(policy, tokenizer, cfg, version) rebuilt from a pack_weights blob."""
-    from magnified.checkpoint import load_state_tensors
+    """(policy, tokenizer, cfg, version) rebuilt from a pack_weights blob; WeightsRefused if it is damaged."""
+    from magnified.checkpoint import CheckpointError, load_state_tensors
     from magnified.policy import build_policy, pick_device
     from magnified.tokenizer import load_tokenizer
 
     state, cfg, tok_json, version = unpack_weights(blob)
-    with tempfile.TemporaryDirectory() as tmp:
-        (Path(tmp) / "tokenizer.json").write_text(tok_json)
-        tokenizer = load_tokenizer(tmp)
-    policy = build_policy(cfg, tokenizer)
-    load_state_tensors(policy, state)
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            (Path(tmp) / "tokenizer.json").write_text(tok_json, encoding="utf-8")
+            tokenizer = load_tokenizer(tmp)
+        policy = build_policy(cfg, tokenizer)
+        load_state_tensors(policy, state)
+    except (ValueError, KeyError, TypeError, RuntimeError, CheckpointError) as e:  # TokenizerError is a ValueError
+        raise WeightsRefused(f"weights blob does not rebuild a policy ({type(e).__name__}: {e})") from None
     policy.to(device or pick_device())
     policy.eval()
     return policy, tokenizer, cfg, version

@@ -31,31 +31,46 @@ def safetensors_header(data: bytes) -> dict:
                              f"(starts {data[:4]!r})")
     try:
         header = json.loads(data[8:8 + n])
-    except (UnicodeDecodeError, ValueError) as e:
-        raise WeightsRefused(f"not safetensors: the header is not JSON ({e})") from None
+    except (UnicodeDecodeError, ValueError, RecursionError) as e:  # RecursionError: a deeply nested header
+        raise WeightsRefused(f"not safetensors: the header is not JSON ({type(e).__name__}: {e})") from None
     if not isinstance(header, dict):
         raise WeightsRefused("not safetensors: the header is not a JSON object")
     body = len(data) - 8 - n
+    spans = []
     for name, t in header.items():
         if name == "__metadata__":
             if not (isinstance(t, dict) and all(isinstance(v, str) for v in t.values())):
                 raise WeightsRefused("safetensors __metadata__ must map strings to strings")
             continue
-        try:
-            itemsize = _SAFETENSORS_DTYPES[t["dtype"]]
-            start, end = t["data_offsets"]
-            count = 1
-            for d in t["shape"]:
-                if not isinstance(d, int) or d < 0:
-                    raise ValueError(d)
-                count *= d
-            ok = isinstance(start, int) and isinstance(end, int) and 0 <= start <= end <= body
-            ok = ok and end - start == count * itemsize
-        except (KeyError, TypeError, ValueError):
-            ok = False
-        if not ok:
-            raise WeightsRefused(f"safetensors tensor {name!r} has a bad dtype, shape or data_offsets")
+        spans.append((_tensor_span(name, t, body), name))
+    # As the safetensors library requires: the tensors tile the data exactly, with no gap or overlap.
+    covered = 0
+    for (start, end), name in sorted(spans):
+        if start != covered:
+            raise WeightsRefused(f"safetensors tensor {name!r} starts at byte {start}, expected {covered}")
+        covered = end
+    if covered != body:
+        raise WeightsRefused(f"safetensors tensors cover {covered} of the {body} data bytes")
     return header
+
+
+def _tensor_span(name: str, t, body: int) -> tuple[int, int]:
+    """(start, end) data offsets of one header entry, checked against its dtype, shape and the body size."""
+    try:
+        itemsize = _SAFETENSORS_DTYPES[t["dtype"]]
+        start, end = t["data_offsets"]
+        count = 1
+        for d in t["shape"]:
+            if not isinstance(d, int) or isinstance(d, bool) or d < 0:
+                raise ValueError(d)
+            count *= d
+        ok = all(isinstance(v, int) and not isinstance(v, bool) for v in (start, end)) and 0 <= start <= end <= body
+        ok = ok and end - start == count * itemsize
+    except (KeyError, TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise WeightsRefused(f"safetensors tensor {name!r} has a bad dtype, shape or data_offsets")
+    return start, end
 
 
 def weights_info(state_bytes: bytes, version: int, run: str) -> bytes:

@@ -97,3 +97,22 @@ def test_report_gives_mean_and_spread_and_checks_the_claim(tmp_path):
         reproduce.eval_dir(tmp_path, "rlft_w_o=0.5", seed, "open").rmdir()
         fake_eval(tmp_path, "rlft_w_o=0.5", seed, "open", overlap_rate=0.1, offroad_rate=0.05, ade_8s=5.6)
     assert "does NOT hold" in reproduce.write_report(tmp_path, [0, 1]).read_text()
+
+
+def test_readme_block_is_rewritten_from_the_reports(tmp_path):
+    rep, demo, docs = tmp_path / "rep", tmp_path / "demo", tmp_path / "docs" / "results"
+    fake_eval(rep, "sft", 0, "open")
+    fake_eval(rep, "rlft_w_o=0", 0, "open")
+    reproduce.write_report(rep, [0])
+    demo.mkdir()
+    (demo / "report.md").write_text("# demo\n\n## Planning\n\n| a |\n\n![p](planning.png)\n")
+    (demo / "planning.png").write_bytes(b"png")
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# X\n\nintro\n\n{reproduce.README_BEGIN}\nold numbers\n{reproduce.README_END}\n\n## After\n")
+    reproduce.update_readme(readme, rep, demo, docs)
+    text = readme.read_text()
+    assert "old numbers" not in text and text.startswith("# X\n\nintro\n") and text.endswith("## After\n")
+    assert "#### Planning" in text and "![p](docs/results/demo_planning.png)" in text
+    assert "(docs/results/reproduce_wo_tradeoff.png)" in text and (docs / "reproduce_wo_tradeoff.png").exists()
+    reproduce.update_readme(readme, rep, demo, docs)
+    assert readme.read_text() == text, "regenerating gives the same README"
