@@ -89,6 +89,13 @@ class Actor:
             time.sleep(1.0)
             return False
 
+    def learner_is_backed_up(self) -> bool:
+        """Whether the learner's queue already holds a full batch beyond the one it is gathering: then
+        sampling more only makes stale rollouts (the learner would drop them, or train off-policy)."""
+        status = self.endpoint.learner_status() or {}
+        batch = (self.planner.cfg if self.planner is not None else self.cfg).rl.batch_size  # the learner's
+        return int(status.get("queue_depth", 0)) >= 2 * batch
+
     def run_loop(self, should_stop) -> None:
         while self.planner is None:
             if should_stop() or not self.ensure_learner(should_stop):
@@ -105,6 +112,9 @@ class Actor:
             announced = self.endpoint.latest_announced_version()
             # != rather than >: a learner restarted from an older checkpoint serves a lower version.
             if announced is not None and announced != self.version and not self.try_pull():
+                continue
+            if self.learner_is_backed_up():
+                time.sleep(0.05)  # backpressure: rollouts made now would only age in the learner's queue
                 continue
             self.iteration()
             now = time.monotonic()

@@ -22,6 +22,7 @@ from magnified.rollout import RolloutData
 from magnified.weights import pack_weights
 
 log = logging.getLogger("learner")
+PROGRESS_FILE = "progress.jsonl"  # RUN/progress.jsonl: one JSON line per training step
 
 
 class NoCheckpoint(SystemExit):
@@ -43,6 +44,20 @@ def find_init(init: str | None, sft_dir: str = "runs/sft") -> Path:
                            f"  python -m sim.make_scenes\n  python -m learner --stage sft --out {sft_dir}\n"
                            f"or pass --init CKPT.")
     return found
+
+
+def resume_version(checkpointed: int, progress_path: Path) -> int:
+    """The version a resumed run serves its checkpoint's weights as. A crashed run may have published versions
+    past its last checkpoint (each is in progress.jsonl before it goes out); reusing one of those numbers for
+    other weights would let an actor that holds them keep them as current, so go on above them."""
+    published = checkpointed
+    if progress_path.is_file():
+        for line in progress_path.read_text().splitlines():
+            try:
+                published = max(published, int(json.loads(line)["policy_version"]))
+            except (ValueError, KeyError, TypeError):
+                continue  # not a progress line
+    return checkpointed if published == checkpointed else published + 1
 
 
 class StalenessFilter:
@@ -78,7 +93,8 @@ class RLFTWorker:
         if resume_from is not None:
             state = read_state(resume_from)
             self.init = Path(state.get("init", str(init)))
-            step, self.version = int(state["step"]), int(state["policy_version"])
+            step = int(state["step"])
+            self.version = resume_version(int(state["policy_version"]), out / PROGRESS_FILE)
             log.info("resuming from %s: step %d, policy version %d", resume_from, step, self.version)
         else:
             reset_value_head(policy)
@@ -92,6 +108,7 @@ class RLFTWorker:
         self.stop_requested = False
         self.rollouts_seen = 0
         self.actors_seen: Counter[str] = Counter()
+        self.progress_path = out / PROGRESS_FILE
 
     @property
     def step(self) -> int:
@@ -133,8 +150,11 @@ class RLFTWorker:
             self.actors_seen.update(r.actor_id for r in rollouts)
             lags = [self.version - r.policy_version for r in rollouts]
             stats = self.learner.step(rollouts_to_batch(rollouts, self.tokenizer.pad_id))
-            if self.step % self.cfg.rl.sync_every == 0:
+            synced = self.step % self.cfg.rl.sync_every == 0
+            if synced:
                 self.version += 1
+            self.write_progress(endpoint)  # before the weights go out: every version served is on record
+            if synced:
                 endpoint.publish_weights(self.weights(), self.version)
             now = time.monotonic()
             self.log_step(writer, stats, rollouts, lags, endpoint, len(rollouts) / max(now - last, 1e-9))
@@ -164,6 +184,21 @@ class RLFTWorker:
     def status(self, endpoint, stop: bool) -> dict:
         return {"run": self.run, "step": self.step, "policy_version": self.version, "stop": stop,
                 "queue_depth": endpoint.queue_depth(), "max_steps": self.max_steps}
+
+    def progress(self, endpoint) -> dict:
+        """Where training stands and what the intake let in or kept out so far (one RUN/progress.jsonl line)."""
+        # The serial endpoint has no network intake, so no IntakeStats.
+        intake = endpoint.stats() if hasattr(endpoint, "stats") else None
+        return {"unix_s": time.time(), "step": self.step, "policy_version": self.version,
+                "rollouts_trained": self.rollouts_seen, "rollouts_accepted": intake.accepted if intake else None,
+                "live_actors": len(endpoint.live_actors()), "queue_depth": endpoint.queue_depth(),
+                "dropped": {"stale": self.staleness.dropped, "queue_full": intake.dropped_full if intake else 0},
+                "rejected": dict(endpoint.rejected())}
+
+    def write_progress(self, endpoint) -> None:
+        """Append this step's progress line; a resumed run appends to the same file."""
+        with open(self.progress_path, "a") as f:
+            f.write(json.dumps(self.progress(endpoint)) + "\n")
 
     def log_step(self, writer, stats: dict, rollouts: list[RolloutData], lags: list[int], endpoint,
                  rate: float) -> None:

@@ -34,6 +34,12 @@ class ArchiveError(RuntimeError):
     """An archive file cannot be written or read; the message names the file."""
 
 
+_NO_SPACE = {errno.ENOSPC: " (disk full: no space left on the device; the complete chunks before it stay readable)",
+             errno.EDQUOT: " (disk quota used up; the complete chunks before it stay readable)",
+             errno.EFBIG: " (file too large: past the file size limit, ulimit -f; the complete chunks before it "
+                          "stay readable)"}
+
+
 # ----------------------------------------------------------------------------- schemas
 
 
@@ -167,7 +173,7 @@ class ArchiveWriter:
         return self.path.with_name(self.path.name + ".part")
 
     def _fail(self, e: OSError, doing: str):
-        hint = " (disk full)" if getattr(e, "errno", None) == errno.ENOSPC else ""
+        hint = _NO_SPACE.get(getattr(e, "errno", None), "")
         return ArchiveError(f"{self._part}: cannot {doing} the MCAP archive{hint}: {e}")
 
     def _open(self) -> None:
@@ -190,7 +196,19 @@ class ArchiveWriter:
                                           "file_index": str(self._index)})
             self._writer = w
         except OSError as e:
+            self._discard_part()
             raise self._fail(e, "open") from e
+
+    def _discard_part(self) -> None:
+        """Close and remove a file that failed before it held a message: nothing in it is worth recovering."""
+        try:
+            self._stream.close()
+        except (OSError, AttributeError):  # unflushable header bytes; or open() itself failed
+            pass
+        try:
+            self._part.unlink()
+        except OSError:
+            pass
 
     def write(self, rollouts: Iterable[RolloutData]) -> None:
         """Append rollouts (one message on each channel per rollout); rotate when the file is full."""
@@ -211,7 +229,7 @@ class ArchiveWriter:
                 self._finish()
                 self._index += 1
         except OSError as e:
-            raise self._fail(e, "write") from e
+            raise self._abandon(e, "write") from e
 
     def flush(self) -> None:
         """End the current chunk and flush it: what was written so far survives a crash."""
@@ -219,7 +237,7 @@ class ArchiveWriter:
             try:
                 self._writer.flush()
             except OSError as e:
-                raise self._fail(e, "flush") from e
+                raise self._abandon(e, "flush") from e
 
     def _finish(self) -> None:
         w, self._writer = self._writer, None
@@ -230,12 +248,21 @@ class ArchiveWriter:
             self._stream.close()
             os.replace(self._part, self.path)
         except OSError as e:
-            try:
-                self._stream.close()
-            except OSError:
-                pass  # the buffered bytes cannot be written either; the error below says why
-            raise self._fail(e, "finish") from e
+            raise self._abandon(e, "finish") from e
         self.files.append(self.path)
+
+    def _abandon(self, e: OSError, doing: str) -> ArchiveError:
+        """After a failed write keep the file as it is (its complete chunks stay readable, the next start
+        renames it) and go on in a new file: writing on would put bytes after a torn chunk, and reopening
+        this name would truncate it. Returns the error to raise."""
+        error = self._fail(e, doing)
+        self._writer = None
+        try:
+            self._stream.close()
+        except OSError:
+            pass  # the buffered bytes cannot be written either; the error says why
+        self._index += 1
+        return error
 
     def close(self) -> None:
         self._closed = True

@@ -1,6 +1,7 @@
 """Checkpoint directories (safetensors + JSON + TOML, never pickle), written atomically."""
 from __future__ import annotations
 
+import errno
 import json
 import os
 import random
@@ -23,6 +24,28 @@ TRAIN_WEIGHTS = "train_weights.safetensors"  # raw weights behind a weight-avera
 
 class CheckpointError(RuntimeError):
     """A checkpoint cannot be written or read; the message names the path."""
+
+
+_NO_SPACE = {errno.ENOSPC: "no space left on the device (the disk is full)",
+             errno.EDQUOT: "the disk quota is used up",
+             errno.EFBIG: "file too large (past the file size limit, ulimit -f)"}
+
+
+def no_space_reason(e: BaseException) -> str | None:
+    """A sentence when a write failed for lack of room, else None. safetensors reports the OS error only as
+    "(os error N)" in its message, so that is read too."""
+    code = getattr(e, "errno", None)
+    if code is None and (m := re.search(r"\(os error (\d+)\)", str(e))):
+        code = int(m.group(1))
+    return _NO_SPACE.get(code)
+
+
+def _write_failed(final: Path, e: BaseException) -> CheckpointError:
+    reason = no_space_reason(e)
+    if reason is None:
+        return CheckpointError(f"cannot write checkpoint {final}: {e}")
+    return CheckpointError(f"cannot write checkpoint {final}: {reason}; the checkpoints already there are "
+                           f"untouched ({type(e).__name__}: {e})")
 
 
 def checkpoint_dir(run_dir: str | Path, step: int) -> Path:
@@ -59,7 +82,10 @@ def state_tensors(module: torch.nn.Module) -> dict[str, torch.Tensor]:
 
 def load_state_tensors(module: torch.nn.Module, tensors: dict[str, torch.Tensor], where: str = "weights") -> None:
     """Load tensors saved by `state_tensors`; a missing key is only allowed if it is tied to a loaded one."""
-    missing, unexpected = module.load_state_dict(tensors, strict=False)
+    try:
+        missing, unexpected = module.load_state_dict(tensors, strict=False)
+    except RuntimeError as e:  # a tensor of the wrong shape
+        raise CheckpointError(f"{where}: tensors do not fit the model (model/config mismatch?): {e}") from None
     if unexpected:
         raise CheckpointError(f"{where}: unexpected tensors {unexpected[:5]} (model/config mismatch?)")
     if missing:
@@ -125,8 +151,21 @@ def load_optimizer_state(directory: str | Path, optimizer: torch.optim.Optimizer
         tensors = load_file(str(path))
     except Exception as e:  # SafetensorError, a missing or non-JSON metadata entry
         raise CheckpointError(f"{path}: cannot read optimizer state: {e}") from None
-    if meta["type"] != type(optimizer).__name__:
-        raise CheckpointError(f"{path}: holds {meta['type']} state, not {type(optimizer).__name__}")
+    try:
+        state, groups = _optimizer_unflat(tensors, meta, type(optimizer).__name__)
+    except (KeyError, TypeError, ValueError, AttributeError) as e:  # damaged names or metadata
+        raise CheckpointError(f"{path}: malformed optimizer state ({type(e).__name__}: {e})") from None
+    try:
+        optimizer.load_state_dict({"state": state, "param_groups": groups})
+    except (ValueError, KeyError, TypeError, RuntimeError) as e:
+        raise CheckpointError(f"{path}: optimizer state does not fit this model: {e}") from None
+
+
+def _optimizer_unflat(tensors: dict[str, torch.Tensor], meta: dict[str, Any],
+                      expected_type: str) -> tuple[dict[int, dict[str, Any]], list]:
+    """Inverse of _optimizer_flat: (state, param_groups); KeyError/TypeError/ValueError when malformed."""
+    if meta["type"] != expected_type:
+        raise ValueError(f"holds {meta['type']} state, not {expected_type}")
     state: dict[int, dict[str, Any]] = {}
     for key, value in tensors.items():
         _, idx, name = key.split(".", 2)
@@ -138,10 +177,7 @@ def load_optimizer_state(directory: str | Path, optimizer: torch.optim.Optimizer
     for g in groups:
         if isinstance(g.get("betas"), list):
             g["betas"] = tuple(g["betas"])
-    try:
-        optimizer.load_state_dict({"state": state, "param_groups": groups})
-    except (ValueError, KeyError) as e:
-        raise CheckpointError(f"{path}: optimizer state does not fit this model: {e}") from None
+    return state, groups
 
 
 # ----------------------------------------------------------------------------- save / load
@@ -167,7 +203,7 @@ def save_checkpoint(directory: str | Path, policy: torch.nn.Module, tokenizer: A
         final.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f"{final.name}.tmp-", dir=final.parent))
     except OSError as e:
-        raise CheckpointError(f"cannot create checkpoint {final}: {e}") from None
+        raise _write_failed(final, e) from e
     try:
         save_file(state_tensors(policy), str(tmp / "model.safetensors"), metadata={"format": "pt"})
         if train_weights is not None:
@@ -192,21 +228,23 @@ def save_checkpoint(directory: str | Path, policy: torch.nn.Module, tokenizer: A
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(tmp, final)
-    except CheckpointError:
+    except BaseException as e:  # no half-written directory stays behind, whatever stopped the write
         shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(e, Exception) and not isinstance(e, CheckpointError):  # OSError, SafetensorError, ...
+            raise _write_failed(final, e) from e
         raise
-    except (OSError, RuntimeError, ValueError, TypeError) as e:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise CheckpointError(f"cannot write checkpoint {final}: {e}") from None
     return final
 
 
 def read_state(directory: str | Path) -> dict[str, Any]:
     path = Path(directory) / "state.json"
     try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
+        state = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise CheckpointError(f"{path}: cannot read checkpoint state: {e}") from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: checkpoint state is not a JSON object")
+    return state
 
 
 def load_train_weights(directory: str | Path, module: torch.nn.Module) -> bool:
@@ -225,7 +263,7 @@ def load_train_weights(directory: str | Path, module: torch.nn.Module) -> bool:
 def load_checkpoint(directory: str | Path, device: torch.device | str | None = None):
     """(policy, tokenizer, cfg, state) from a checkpoint directory; the policy is on `device`."""
     from magnified.policy import build_policy, pick_device
-    from magnified.tokenizer import load_tokenizer
+    from magnified.tokenizer import TokenizerError, load_tokenizer
 
     d = Path(directory)
     if not d.is_dir():
@@ -235,11 +273,17 @@ def load_checkpoint(directory: str | Path, device: torch.device | str | None = N
             raise CheckpointError(f"checkpoint {d} is incomplete: no {name}")
     try:
         cfg = load_config(d / "config.toml")
-    except ConfigError as e:
+    except (ConfigError, UnicodeDecodeError) as e:
         raise CheckpointError(f"{d / 'config.toml'}: {e}") from None
     state = read_state(d)
-    tokenizer = load_tokenizer(str(d))
-    policy = build_policy(cfg, tokenizer, checkpoint_dir=str(d), device="cpu")
+    try:
+        tokenizer = load_tokenizer(str(d))
+    except TokenizerError as e:  # names the file
+        raise CheckpointError(str(e)) from None
+    try:
+        policy = build_policy(cfg, tokenizer, checkpoint_dir=str(d), device="cpu")
+    except (ValueError, KeyError, TypeError, RuntimeError) as e:  # e.g. a damaged config's impossible shapes
+        raise CheckpointError(f"{d}: cannot build the model its config.toml describes: {e}") from None
     try:
         tensors = load_file(str(d / "model.safetensors"))
     except Exception as e:  # safetensors raises its own SafetensorError for a bad header

@@ -67,6 +67,8 @@ class TrajectoryConfig:
     num_waypoints: int = _f(16, "waypoints the model writes")
     output_hz: float = _f(2.0, "rate of the written waypoints [Hz]")
     sim_hz: float = _f(10.0, "rate used for metrics and dynamics [Hz]")
+    max_speed_mps: float = _f(60.0, "a written waypoint farther than this speed allows from the one before "
+                                    "(the first: from the ego) ends the plan as implausible [m/s]; 0 = off")
 
     @property
     def horizon_s(self) -> float:

@@ -9,7 +9,7 @@ import torch
 from magnified.config import Config
 from magnified.inputs import collate, make_example
 from magnified.scene import Scene
-from magnified.trajectory_text import Alignment, DecodeResult, align_tokens, decode_plan
+from magnified.trajectory_text import Alignment, DecodeResult, align_tokens, check_plausible, decode_plan
 
 
 @dataclass(frozen=True)
@@ -85,6 +85,7 @@ class ModelPlanner:
         tokens, logprobs, mask = (out.tokens.cpu().numpy(), out.logprobs.float().cpu().numpy(),
                                   out.mask.cpu().numpy())
         n = cfg.trajectory.num_waypoints
+        max_step = cfg.trajectory.max_speed_mps / cfg.trajectory.output_hz
         results = []
         for i, ex in enumerate(examples):
             length = int(mask[i].sum())
@@ -93,7 +94,7 @@ class ModelPlanner:
             text, offsets = output_offsets(self.tokenizer, text_ids)
             if length > len(text_ids):  # EOS: an empty span at the end of the text
                 offsets = np.concatenate([offsets, [[len(text), len(text)]]]).astype(np.int64)
-            decoded = decode_plan(text, n)
+            decoded = check_plausible(decode_plan(text, n), max_step)
             alignment = align_tokens(decoded, offsets, n)
             results.append(PlanResult(
                 xy=pad_plan(decoded.xy, n), num_parsed=int(min(len(decoded.xy), n)),

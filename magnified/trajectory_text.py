@@ -12,7 +12,7 @@ from magnified.scene import Scene
 
 WAYPOINT_SEPARATOR = " and "
 COORD_SEPARATOR = ", "
-STATUSES = ("ok", "too_few", "too_many", "malformed")
+STATUSES = ("ok", "too_few", "too_many", "malformed", "implausible")
 
 # ASCII digits only: Python's \d also matches other scripts' digits, which float() would accept.
 _NUMBER = re.compile(r"-?[0-9]+(?:\.[0-9]+)?")
@@ -48,7 +48,7 @@ class DecodeResult:
 
     xy          (K, 2) float64 [m]: the waypoints parsed, in order (at most num_waypoints)
     spans       (K, 2) int64: character span [start, end) of each parsed waypoint "x, y"
-    status      "ok" | "too_few" | "too_many" | "malformed"
+    status      "ok" | "too_few" | "too_many" | "malformed" | "implausible" (check_plausible)
     error_char  character index where parsing failed (len(text) when the text ended early);
                 None when status is "ok"
     text_len    len(text)
@@ -145,6 +145,24 @@ def decode_plan(text: str, num_waypoints: int) -> DecodeResult:
         if sep is None:
             return fail(rest, _unfinished_separator(text, rest))
         pos = sep.end()
+
+
+def check_plausible(decoded: DecodeResult, max_step_m: float) -> DecodeResult:
+    """`decoded` cut before its first waypoint farther than max_step_m from the waypoint before it (the
+    first one: from the origin, where the ego is now). Such a plan is status "implausible", with
+    error_char at that waypoint's first character, so its reward and metrics treat the rest as unwritten.
+    A jump no vehicle can make would otherwise escape the costs (far outside the map nothing overlaps,
+    and the nearest road edge's side says nothing). max_step_m <= 0 turns the check off.
+    """
+    if max_step_m <= 0 or decoded.num_parsed == 0:
+        return decoded
+    prev = np.vstack([np.zeros((1, 2)), decoded.xy[:-1]])
+    far = np.flatnonzero(np.hypot(*(decoded.xy - prev).T) > max_step_m)
+    if far.size == 0:
+        return decoded
+    k = int(far[0])
+    return DecodeResult(xy=decoded.xy[:k], spans=decoded.spans[:k], status="implausible",
+                        error_char=int(decoded.spans[k, 0]), text_len=decoded.text_len)
 
 
 @dataclass(frozen=True)

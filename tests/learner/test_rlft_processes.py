@@ -2,93 +2,23 @@
 from __future__ import annotations
 
 import json
-import os
 import re
 import signal
-import socket
 import subprocess
 import sys
-import time
-from pathlib import Path
 
-import psutil
 import pytest
 
 from magnified.archive import iter_archive
 from magnified.checkpoint import latest_checkpoint, read_state
-
-ROOT = Path(__file__).resolve().parents[2]
-TINY = str(ROOT / "configs" / "tiny.toml")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def env() -> dict:
-    e = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
-    e["PYTHONPATH"] = str(ROOT) + os.pathsep + e.get("PYTHONPATH", "")
-    return e
-
-
-def transport_args(port: int) -> list[str]:
-    ep = f'["tcp/127.0.0.1:{port}"]'
-    return ["--set", f"transport.listen={ep}", "--set", f"transport.connect={ep}"]
+from tests.processes import (ROOT, actor_children, env, finish, free_port, make_tiny_run, start_actors,
+                             start_learner, stop, wait_for)
 
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     """Tiny scenes and a tiny SFT checkpoint, made once for the module."""
-    root = tmp_path_factory.mktemp("rlft")
-    for split, n, seed in (("train", 12, 1), ("eval", 4, 2)):
-        subprocess.run([sys.executable, "-m", "sim.make_scenes", "--config", TINY, "--out", str(root / split),
-                        "--num-scenes", str(n), "--seed", str(seed)], check=True, env=env(), cwd=ROOT,
-                       capture_output=True)
-    subprocess.run([sys.executable, "-m", "learner", "--stage", "sft", "--config", TINY, "--scenes",
-                    str(root / "train" / "*"), "--eval-scenes", str(root / "eval" / "*"), "--out", str(root / "sft"),
-                    "--max-steps", "2"], check=True, env=env(), cwd=ROOT, capture_output=True)
-    return root, latest_checkpoint(root / "sft")
-
-
-def start_learner(root, init, out, port, steps, *extra) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "learner", "--stage", "rlft", "--config", TINY, *transport_args(port),
-           "--init", str(init), "--out", str(out), "--max-steps", str(steps), *extra]
-    return subprocess.Popen(cmd, env=env(), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-
-
-def start_actors(root, port, n=2, *extra) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "actors", "--n", str(n), "--config", TINY, *transport_args(port),
-           "--scenes", str(root / "train" / "*"), *extra]
-    return subprocess.Popen(cmd, env=env(), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-
-
-def finish(proc: subprocess.Popen, timeout: float) -> str:
-    try:
-        out, _ = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, _ = proc.communicate()
-        pytest.fail(f"process did not finish in {timeout} s:\n{out[-4000:]}")
-    return out
-
-
-def stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        for child in psutil.Process(proc.pid).children(recursive=True):
-            child.kill()
-        proc.kill()
-        proc.communicate()
-
-
-def wait_for(predicate, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.2)
-    pytest.fail(f"timed out waiting for {what}")
+    return make_tiny_run(tmp_path_factory.mktemp("rlft"))
 
 
 def test_learner_and_two_actors_train_and_archive(tiny_run, tmp_path):
@@ -129,12 +59,11 @@ def test_actor_kill_restart_learner_and_junk_messages(tiny_run, tmp_path):
     actors = start_actors(root, port, 2, "--set", "actor.connect_timeout_s=120")
     try:
         wait_for(lambda: latest_checkpoint(out) is not None, 180, "the first learner checkpoint")
-        children = [c for c in psutil.Process(actors.pid).children()
-                    if "resource_tracker" not in " ".join(c.cmdline())]
+        children = actor_children(actors)
         assert len(children) == 2
         children[0].kill()  # kill -9 one actor
         learner.send_signal(signal.SIGKILL)  # and the learner, mid-run
-        learner.communicate()
+        learner.wait()
         first = read_state(latest_checkpoint(out))
         survivor = children[1]
         assert survivor.is_running()
@@ -146,8 +75,7 @@ def test_actor_kill_restart_learner_and_junk_messages(tiny_run, tmp_path):
         try:
             log = finish(learner, 240)
         except BaseException:
-            stop(actors)
-            print("actors output:\n", actors.stdout.read()[-4000:])
+            print("actors output:\n", stop(actors)[-4000:])
             raise
         assert learner.returncode == 0, log[-3000:]
         assert f"resuming from" in log and f"step {first['step']}" in log

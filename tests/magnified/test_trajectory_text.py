@@ -190,3 +190,17 @@ def test_future_waypoints_in_ego_frame():
     # Past the log's end (index 90) the waypoints are invalid.
     long, ok = future_waypoints(scene, TrajectoryConfig(num_waypoints=20, output_hz=2.0, sim_hz=10.0))
     assert ok.tolist() == [True] * 16 + [False] * 4 and np.all(long[~ok] == 0)
+
+
+def test_check_plausible_cuts_a_plan_at_its_first_impossible_jump():
+    from magnified.trajectory_text import check_plausible
+
+    text = "1.00, 0.00 and 2.00, 0.00 and 1500.00, 3.00 and 3.00, 0.00"
+    decoded = check_plausible(decode_plan(text, 4), max_step_m=30.0)
+    assert decoded.status == "implausible" and decoded.num_parsed == 2
+    assert decoded.error_char == text.index("1500.00")
+    assert check_plausible(decode_plan(text, 4), max_step_m=0).status == "ok", "0 turns the check off"
+    first = check_plausible(decode_plan("40.00, 0.00 and 41.00, 0.00", 2), max_step_m=30.0)
+    assert first.status == "implausible" and first.num_parsed == 0, "the first waypoint is measured from the ego"
+    fine = decode_plan("10.00, 0.00 and 20.00, 5.00", 2)
+    assert check_plausible(fine, max_step_m=30.0) is fine
