@@ -135,11 +135,11 @@ class RewardConfig:
 @dataclass(frozen=True)
 class RLConfig:
     steps: int = _f(40, "learner steps")
-    batch_size: int = _f(32, "rollouts per learner step")
+    batch_size: int = _f(64, "rollouts per learner step")
     lr_peak: float = _f(1e-4, "peak learning rate")
     warmup_frac: float = _f(0.2, "share of steps with linear warm-up, then constant")
     gamma: float = _f(1.0, "discount of the reward-to-go")
-    alpha: float = _f(0.1, "KL weight: (1-alpha) pg + alpha KL")
+    alpha: float = _f(0.3, "KL weight: (1-alpha) pg + alpha KL")
     value_coef: float = _f(0.5, "value-loss coefficient c_v")
     kl_estimator: str = _f("exact", "exact (full vocabulary) | k1 | k3")
     temperature: float = _f(1.0, "sampling temperature of the actors")

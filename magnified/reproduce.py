@@ -3,7 +3,7 @@
 The grid (each cell once per seed):
   SFT          sft (the default), blackout (black images), no_route (prompt without the route)
   RLFT         from each seed's default SFT: w_o in {0, 0.25, 0.5, 0.75, 1}, alpha in {0, 0.1, 0.3, 0.5},
-               token- vs sequence-level reward (w_o = 0.5, alpha = 0.1 is the shared default cell)
+               token- vs sequence-level reward (w_o = 0.5, alpha = 0.3, token is the shared default cell)
   evaluation   every run on the eval split, open loop (one plan per scene, `--replan-every` = horizon);
                constant velocity, SFT and default RLFT also closed loop (re-plan every eval.replan_every)
 
@@ -44,12 +44,13 @@ RLFT_VARIANTS: dict[str, tuple[str, ...]] = {
     "w_o=0.75": ("reward.w_o=0.75",),
     "w_o=1": ("reward.w_o=1.0",),
     "alpha=0": ("rl.alpha=0.0",),
-    "alpha=0.3": ("rl.alpha=0.3",),
+    "alpha=0.1": ("rl.alpha=0.1",),
     "alpha=0.5": ("rl.alpha=0.5",),
     "sequence": ("reward.level=sequence",),
 }
+DEFAULT_ALPHA = "0.3"  # configs/default.toml's rl.alpha: the DEFAULT_RLFT cell is the alpha sweep's 0.3
 W_O_SWEEP = ("w_o=0", "w_o=0.25", DEFAULT_RLFT, "w_o=0.75", "w_o=1")
-ALPHA_SWEEP = ("alpha=0", DEFAULT_RLFT, "alpha=0.3", "alpha=0.5")  # DEFAULT_RLFT has alpha = 0.1
+ALPHA_SWEEP = ("alpha=0", "alpha=0.1", DEFAULT_RLFT, "alpha=0.5")
 LEVEL_SWEEP = (DEFAULT_RLFT, "sequence")
 ABLATION_COLUMNS = (("ade_8s", "ADE@8s [m]"), ("overlap_rate", "Overlap Rate"), ("offroad_rate", "Off-Road Rate"),
                     ("route_progress", "Route Progress"), ("parse_failure_rate", "Parse failures"))
@@ -274,7 +275,7 @@ def md_table(rows: dict[str, dict], labels: dict[str, str], columns) -> str:
 
 def rlft_label(variant: str) -> str:
     if variant == DEFAULT_RLFT:
-        return "RLFT (w_o = 0.5, α = 0.1, token)"
+        return f"RLFT (w_o = 0.5, α = {DEFAULT_ALPHA}, token)"
     if variant == "sequence":
         return "RLFT, sequence-level reward"
     key, value = variant.split("=")

@@ -116,3 +116,10 @@ def test_readme_block_is_rewritten_from_the_reports(tmp_path):
     assert "(docs/results/reproduce_wo_tradeoff.png)" in text and (docs / "reproduce_wo_tradeoff.png").exists()
     reproduce.update_readme(readme, rep, demo, docs)
     assert readme.read_text() == text, "regenerating gives the same README"
+
+
+def test_the_default_cell_is_the_configs_alpha():
+    from magnified.config import load_config
+
+    assert float(reproduce.DEFAULT_ALPHA) == load_config().rl.alpha
+    assert load_config().reward.w_o == 0.5 and load_config().reward.level == "token"
