@@ -9,7 +9,7 @@ import time
 import numpy as np
 import torch
 
-from magnified.checkpoint import load_state_tensors
+from magnified.checkpoint import CheckpointError, load_state_tensors
 from magnified.config import Config
 from magnified.planner import ModelPlanner
 from magnified.rewards import Reward
@@ -83,7 +83,7 @@ class Actor:
         try:
             self.pull()
             return True
-        except (WeightsRefused, TimeoutError) as e:
+        except (WeightsRefused, CheckpointError, TimeoutError) as e:  # CheckpointError: a blob of another shape
             log.warning("%s: weights pull failed (%s); keeping version %d and retrying", self.actor_id, e,
                         self.version)
             time.sleep(1.0)

@@ -187,12 +187,11 @@ class RLFTWorker:
 
     def progress(self, endpoint) -> dict:
         """Where training stands and what the intake let in or kept out so far (one RUN/progress.jsonl line)."""
-        # The serial endpoint has no network intake, so no IntakeStats.
-        intake = endpoint.stats() if hasattr(endpoint, "stats") else None
+        intake = endpoint.stats()
         return {"unix_s": time.time(), "step": self.step, "policy_version": self.version,
-                "rollouts_trained": self.rollouts_seen, "rollouts_accepted": intake.accepted if intake else None,
+                "rollouts_trained": self.rollouts_seen, "rollouts_accepted": intake.accepted,
                 "live_actors": len(endpoint.live_actors()), "queue_depth": endpoint.queue_depth(),
-                "dropped": {"stale": self.staleness.dropped, "queue_full": intake.dropped_full if intake else 0},
+                "dropped": {"stale": self.staleness.dropped, "queue_full": intake.dropped_full},
                 "rejected": dict(endpoint.rejected())}
 
     def write_progress(self, endpoint) -> None:

@@ -67,6 +67,13 @@ class SerialEndpoint:
     def rejected(self) -> Counter[str]:
         return Counter()
 
+    def stats(self):
+        """The intake counters of the network endpoint: everything made here is accepted."""
+        from magnified.transport import IntakeStats
+
+        return IntakeStats(messages=0, bytes=0, accepted=self.made, rejected={}, dropped_full=0, queue_depth=0,
+                           per_actor={ACTOR_ID: self.made})
+
     def publish_status(self, status: dict) -> None:
         """Nobody listens in serial mode."""
 
