@@ -6,7 +6,6 @@ import json
 import math
 import os
 import re
-import socket
 import statistics
 import subprocess
 import sys
@@ -23,27 +22,18 @@ import torch  # noqa: E402
 
 from magnified.checkpoint import latest_checkpoint, load_checkpoint  # noqa: E402
 from magnified.config import load_config  # noqa: E402
+from magnified.launch import child_env as launch_env, free_port, loopback_args  # noqa: E402
 
 TINY = ROOT / "configs" / "tiny.toml"
 DEFAULT_SCENES = ROOT / "data" / "synthetic" / "train"
 ACTOR_STATUS = re.compile(r"(actor\d+-\d+): (\d+) rollouts \(([\d.]+)/s\)")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def child_env() -> dict:
-    e = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
-    e["PYTHONPATH"] = str(ROOT) + os.pathsep + e.get("PYTHONPATH", "")
-    return e
+    return launch_env("1")
 
 
-def transport_args(port: int) -> list[str]:
-    ep = f'["tcp/127.0.0.1:{port}"]'
-    return ["--set", f"transport.listen={ep}", "--set", f"transport.connect={ep}"]
+transport_args = loopback_args
 
 
 def run_checked(cmd: list[str], what: str) -> None:

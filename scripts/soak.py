@@ -11,7 +11,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -21,6 +20,8 @@ from pathlib import Path
 import psutil
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from magnified.launch import child_env, free_port, loopback_args  # noqa: E402
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -39,18 +40,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="largest allowed RSS growth after warm-up, as a fraction (default 0.10)")
     p.add_argument("--port", type=int, default=0, help="loopback Zenoh port (default: a free one)")
     return p.parse_args(argv)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def child_env() -> dict:
-    e = dict(os.environ, OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"), PYTHONUNBUFFERED="1")
-    e["PYTHONPATH"] = str(ROOT) + os.pathsep + e.get("PYTHONPATH", "")
-    return e
 
 
 @dataclass
@@ -73,8 +62,7 @@ class Soak:
         return self.out / "rlft"
 
     def transport(self) -> list[str]:
-        ep = f'["tcp/127.0.0.1:{self.port}"]'
-        return ["--config", self.args.config, "--set", f"transport.listen={ep}", "--set", f"transport.connect={ep}"]
+        return ["--config", self.args.config, *loopback_args(self.port)]
 
     def log(self, name: str) -> object:
         return open(self.out / "logs" / f"{name}.log", "w")

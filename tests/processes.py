@@ -2,8 +2,6 @@
 from __future__ import annotations
 
 import json
-import os
-import socket
 import subprocess
 import sys
 import threading
@@ -14,26 +12,17 @@ import psutil
 import pytest
 
 from magnified.checkpoint import latest_checkpoint
+from magnified.launch import child_env, free_port, loopback_args  # noqa: F401  (re-exported to tests)
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = str(ROOT / "configs" / "tiny.toml")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def env() -> dict:
-    e = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
-    e["PYTHONPATH"] = str(ROOT) + os.pathsep + e.get("PYTHONPATH", "")
-    return e
+    return child_env("1")
 
 
-def transport_args(port: int) -> list[str]:
-    ep = f'["tcp/127.0.0.1:{port}"]'
-    return ["--set", f"transport.listen={ep}", "--set", f"transport.connect={ep}"]
+transport_args = loopback_args
 
 
 def make_tiny_run(root: Path) -> tuple[Path, Path]:
