@@ -183,7 +183,7 @@ def test_default_size_and_config_errors():
     tok = build_tokenizer(cfg.tokenizer)
     policy = BuiltinPolicy.from_config(cfg, tok)
     assert 1_000_000 <= policy.num_parameters() <= 5_000_000
-    assert policy.shape.num_image_tokens == 64
+    assert policy.shape.num_image_tokens == (128 // 32) ** 2  # 128 px rasters in 32 px patches
     bad = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, n_heads=3))
     with pytest.raises(ValueError, match="n_heads"):
         BuiltinPolicy.from_config(bad, tok)
