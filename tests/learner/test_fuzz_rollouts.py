@@ -10,7 +10,6 @@ import ast
 import json
 import math
 import re
-import subprocess
 import sys
 import threading
 import time
@@ -262,8 +261,9 @@ def test_the_generator_is_reproducible():
 # ----------------------------------------------------------------------------- against a real learner process
 
 # tiny_run is the shared module fixture: tiny scenes and a tiny SFT checkpoint.
-from test_rlft_processes import (env, finish, free_port, start_actors, start_learner, stop,  # noqa: E402
+from test_rlft_processes import (finish, free_port, start_actors, start_learner, stop,  # noqa: E402
                                  tiny_run)  # noqa: F401
+from tests.processes import Drained, wait_for  # noqa: E402
 
 MAX_STEPS = 24  # the 10,000 messages take about 5 steps of a loaded 2-core machine; the rest is margin
 RSS_GROWTH_LIMIT = 200 * 2**20  # [bytes]
@@ -301,13 +301,14 @@ def test_learner_rejects_and_counts_fuzz_while_an_actor_trains_it(tiny_run, tmp_
     vocab = load_tokenizer(init).vocab_size
     learner = start_learner(root, init, out, port, MAX_STEPS)
     actors = start_actors(root, port, 1)
-    publisher = subprocess.Popen([sys.executable, __file__, "publish", str(port), out.name, str(NUM_MESSAGES),
-                                  str(vocab)], env=env(), cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    publisher = Drained([sys.executable, __file__, "publish", str(port), out.name, str(NUM_MESSAGES), str(vocab)])
     try:
-        started = json.loads(publisher.stdout.readline() or "{}")  # the publisher saw training under way
-        assert started.get("event") == "started", "the fuzz publisher did not start"
+        wait_for(lambda: '"started"' in publisher.output() or publisher.poll() is not None, 240,
+                 "the fuzz publisher to see training under way")
+        assert '"started"' in publisher.output(), f"the fuzz publisher did not start:\n{publisher.output()[-3000:]}"
         rss = RssPeak(learner.pid)
-        report = json.loads(finish(publisher, 240).strip().splitlines()[-1])
+        events = [json.loads(line) for line in finish(publisher, 240).splitlines() if line.startswith("{")]
+        started, report = events[0], events[-1]
         peak = rss.stop()
         assert publisher.returncode == 0
         log = finish(learner, 240)
