@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from magnified import reproduce
+from magnified import reproduce, reproduce_report
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = str(ROOT / "configs" / "tiny.toml")
@@ -88,7 +88,7 @@ def test_report_gives_mean_and_spread_and_checks_the_claim(tmp_path):
         fake_eval(tmp_path, "sft", seed, "open", overlap_rate=ov, offroad_rate=off)
         fake_eval(tmp_path, "rlft_w_o=0.5", seed, "open", overlap_rate=ov - 0.05, offroad_rate=off - 0.04, ade_8s=5.2)
         fake_eval(tmp_path, "rlft_w_o=0", seed, "open", overlap_rate=ov - 0.08, offroad_rate=off + 0.02)
-    report = reproduce.write_report(tmp_path, [0, 1]).read_text()
+    report = reproduce_report.write_report(tmp_path, [0, 1]).read_text()
     assert "| SFT | 2 | 5.000 ± 0.000 | 0.250 ± 0.071 |" in report  # overlap (0.2, 0.3): mean 0.25, std 0.0707
     assert "open loop: overlap rate -20.0%, off-road rate -33.3%, ADE@8s +4.0% → the claim holds" in report
     assert "RLFT, w_o = 0" in report and (tmp_path / "wo_tradeoff.png").stat().st_size > 1000
@@ -96,25 +96,25 @@ def test_report_gives_mean_and_spread_and_checks_the_claim(tmp_path):
         (reproduce.eval_dir(tmp_path, "rlft_w_o=0.5", seed, "open") / "metrics.json").unlink()
         reproduce.eval_dir(tmp_path, "rlft_w_o=0.5", seed, "open").rmdir()
         fake_eval(tmp_path, "rlft_w_o=0.5", seed, "open", overlap_rate=0.1, offroad_rate=0.05, ade_8s=5.6)
-    assert "does NOT hold" in reproduce.write_report(tmp_path, [0, 1]).read_text()
+    assert "does NOT hold" in reproduce_report.write_report(tmp_path, [0, 1]).read_text()
 
 
 def test_readme_block_is_rewritten_from_the_reports(tmp_path):
     rep, demo, docs = tmp_path / "rep", tmp_path / "demo", tmp_path / "docs" / "results"
     fake_eval(rep, "sft", 0, "open")
     fake_eval(rep, "rlft_w_o=0", 0, "open")
-    reproduce.write_report(rep, [0])
+    reproduce_report.write_report(rep, [0])
     demo.mkdir()
     (demo / "report.md").write_text("# demo\n\n## Planning\n\n| a |\n\n![p](planning.png)\n")
     (demo / "planning.png").write_bytes(b"png")
     readme = tmp_path / "README.md"
-    readme.write_text(f"# X\n\nintro\n\n{reproduce.README_BEGIN}\nold numbers\n{reproduce.README_END}\n\n## After\n")
-    reproduce.update_readme(readme, rep, demo, docs)
+    readme.write_text(f"# X\n\nintro\n\n{reproduce_report.README_BEGIN}\nold numbers\n{reproduce_report.README_END}\n\n## After\n")
+    reproduce_report.update_readme(readme, rep, demo, docs)
     text = readme.read_text()
     assert "old numbers" not in text and text.startswith("# X\n\nintro\n") and text.endswith("## After\n")
     assert "#### Planning" in text and "![p](docs/results/demo_planning.png)" in text
     assert "(docs/results/reproduce_wo_tradeoff.png)" in text and (docs / "reproduce_wo_tradeoff.png").exists()
-    reproduce.update_readme(readme, rep, demo, docs)
+    reproduce_report.update_readme(readme, rep, demo, docs)
     assert readme.read_text() == text, "regenerating gives the same README"
 
 
