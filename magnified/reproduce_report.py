@@ -35,12 +35,14 @@ def collect(root: Path, seeds: list[int]) -> dict:
     for loop in out:
         key = "open_loop" if loop == "open" else "closed_loop"
         for name in names:
-            dirs = [eval_dir(root, name, None, loop)] if name == "constant_velocity" else \
-                [eval_dir(root, name, s, loop) for s in seeds]
-            ms = [m for m in (load(d) for d in dirs) if m is not None]
-            if ms:
+            dirs = [(None, eval_dir(root, name, None, loop))] if name == "constant_velocity" else \
+                [(s, eval_dir(root, name, s, loop)) for s in seeds]
+            found = [(s, m) for s, m in ((s, load(d)) for s, d in dirs) if m is not None]
+            if found:
+                ms = [m for _, m in found]
                 out[loop][name] = {k: [m[key].get(k) for m in ms] for k in ms[0][key]}
                 out[loop][name]["num_scenes"] = [m["num_scenes"] for m in ms]
+                out[loop][name]["seed"] = [s for s, _ in found]
     return out
 
 
@@ -77,20 +79,38 @@ def relative(rows: dict, a: str, b: str, key: str) -> float | None:
     return (sa[0] - sb[0]) / abs(sb[0])
 
 
+def claim_verdict(sft: dict, rlft: dict) -> tuple[dict, bool]:
+    """Relative change of RLFT against SFT (means of what is given) and whether the claim holds: lower
+    overlap and off-road rates, ADE@8s within 10 %."""
+    rows = {"sft": sft, "rlft": rlft}
+    r = {k: relative(rows, "rlft", "sft", k) for k in ("overlap_rate", "offroad_rate", "ade_8s")}
+    holds = None not in r.values() and r["overlap_rate"] < 0 and r["offroad_rate"] < 0 and r["ade_8s"] <= 0.10
+    return r, holds
+
+
 def claim_lines(data: dict) -> list[str]:
-    """The paper's claim, checked on the means: RLFT (w_o=0.5) below SFT on overlap and off-road, ADE within 10%."""
+    """The paper's claim, RLFT (w_o=0.5) against SFT, on the means over seeds and on each seed alone."""
     lines = []
     for loop in ("open", "closed"):
         rows = data[loop]
-        if "sft" not in rows or f"rlft_{DEFAULT_RLFT}" not in rows:
+        sft, rlft = rows.get("sft"), rows.get(f"rlft_{DEFAULT_RLFT}")
+        if sft is None or rlft is None:
             continue
-        r = {k: relative(rows, f"rlft_{DEFAULT_RLFT}", "sft", k) for k in ("overlap_rate", "offroad_rate", "ade_8s")}
-        if any(v is None for v in r.values()):
+        r, holds = claim_verdict(sft, rlft)
+        if None in r.values():
             continue
-        holds = r["overlap_rate"] < 0 and r["offroad_rate"] < 0 and r["ade_8s"] <= 0.10
-        lines.append(f"- {loop} loop: overlap rate {100 * r['overlap_rate']:+.1f}%, off-road rate "
+        per_seed = []
+        for seed in [s for s in rlft["seed"] if s in sft["seed"]]:
+            one = [{k: [v[row["seed"].index(seed)]] for k, v in row.items() if isinstance(v, list)}
+                   for row in (sft, rlft)]
+            rs, ok = claim_verdict(*one)
+            if None not in rs.values():
+                per_seed.append(f"seed {seed}: {100 * rs['overlap_rate']:+.1f}% / {100 * rs['offroad_rate']:+.1f}% / "
+                                f"{100 * rs['ade_8s']:+.1f}% ({'holds' if ok else 'does not hold'})")
+        lines.append(f"- {loop} loop, mean over seeds: overlap rate {100 * r['overlap_rate']:+.1f}%, off-road rate "
                      f"{100 * r['offroad_rate']:+.1f}%, ADE@8s {100 * r['ade_8s']:+.1f}% → the claim "
-                     f"{'holds' if holds else 'does NOT hold'}")
+                     f"{'holds' if holds else 'does NOT hold'}"
+                     + (f"; per seed (overlap / off-road / ADE): {'; '.join(per_seed)}" if len(per_seed) > 1 else ""))
     return lines
 
 

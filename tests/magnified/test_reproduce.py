@@ -90,7 +90,8 @@ def test_report_gives_mean_and_spread_and_checks_the_claim(tmp_path):
         fake_eval(tmp_path, "rlft_w_o=0", seed, "open", overlap_rate=ov - 0.08, offroad_rate=off + 0.02)
     report = reproduce_report.write_report(tmp_path, [0, 1]).read_text()
     assert "| SFT | 2 | 5.000 ± 0.000 | 0.250 ± 0.071 |" in report  # overlap (0.2, 0.3): mean 0.25, std 0.0707
-    assert "open loop: overlap rate -20.0%, off-road rate -33.3%, ADE@8s +4.0% → the claim holds" in report
+    assert "open loop, mean over seeds: overlap rate -20.0%, off-road rate -33.3%, ADE@8s +4.0% → the claim holds" in report
+    assert "seed 0: -25.0% / -40.0% / +4.0% (holds); seed 1: -16.7% / -28.6% / +4.0% (holds)" in report
     assert "RLFT, w_o = 0" in report and (tmp_path / "wo_tradeoff.png").stat().st_size > 1000
     for seed in (0, 1):  # ADE 12% worse: the claim fails
         (reproduce.eval_dir(tmp_path, "rlft_w_o=0.5", seed, "open") / "metrics.json").unlink()
