@@ -60,21 +60,6 @@ def resume_version(checkpointed: int, progress_path: Path) -> int:
     return checkpointed if published == checkpointed else published + 1
 
 
-TRIM_EVERY = 100  # steps between malloc_trim calls
-
-
-def release_freed_memory() -> None:
-    """Return freed heap pages to the OS (glibc malloc_trim). Batches of varying shapes fragment the heap,
-    so without this the learner's RSS creeps up over long runs. A no-op without glibc."""
-    import ctypes
-    import ctypes.util
-
-    try:
-        ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
-
-
 class StalenessFilter:
     """Drops rollouts more than `max_lag` versions behind the learner, counting them and their lags."""
 
@@ -177,8 +162,6 @@ class RLFTWorker:
             if self.step % self.cfg.rl.ckpt_every == 0:
                 self.save()
             endpoint.publish_status(self.status(endpoint, stop=False))
-            if self.step % TRIM_EVERY == 0:
-                release_freed_memory()
             bar.update(1)
             bar.set_postfix(loss=f"{stats['total']:.3f}", kl=f"{stats['kl_per_token']:.4f}", v=self.version,
                             actors=len(self.actors_seen))
