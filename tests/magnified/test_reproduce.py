@@ -56,7 +56,7 @@ def test_grid_runs_real_commands_resumes_and_reports(tiny_scenes, tmp_path, caps
     assert "1 to run" in again and "start eval/open/sft_s0" in again and "start sft/" not in again
 
 
-def test_plan_counts_the_whole_grid_and_resumes_interrupted_training(tmp_path):
+def test_plan_counts_the_whole_grid_and_resumes_interrupted_training(tmp_path, capsys):
     args = reproduce.parse_args(["--out", str(tmp_path), "--seeds", "0", "1"])
     steps = reproduce.plan(args)
     names = [s.name for s in steps]
@@ -71,8 +71,14 @@ def test_plan_counts_the_whole_grid_and_resumes_interrupted_training(tmp_path):
     sft = by_name["sft/blackout_s0"]
     (sft.out / "checkpoints" / "step_0000002").mkdir(parents=True)
     runner = reproduce.Runner([sft], tmp_path, jobs=1, dry_run=True)
+    capsys.readouterr()
     assert runner.start(sft) is None  # dry run
-    assert "--resume" in reproduce.resolve(sft.argv) + ["--resume"]
+    started = capsys.readouterr().out
+    assert "start sft/blackout_s0:" in started and started.rstrip().endswith("--resume"), \
+        "a training run with checkpoints but no DONE marker resumes"
+    fresh = by_name["sft/sft_s0"]
+    runner.start(fresh)
+    assert "--resume" not in capsys.readouterr().out, "a run without checkpoints starts fresh"
 
 
 def fake_eval(root: Path, name: str, seed, loop: str, **metrics) -> None:
