@@ -90,6 +90,12 @@ def zenoh_config(cfg, role: str) -> zenoh.Config:
     c.insert_json5("connect/endpoints", json.dumps(connect))
     c.insert_json5("scouting/multicast/enabled", json.dumps(bool(cfg.multicast_scouting)))
     c.insert_json5("transport/link/rx/max_message_size", json.dumps(int(cfg.max_message_mb) * 2**20))
+    if role == "actor":
+        # Zenoh copies any put/query/reply over 3 KB into the sender's shared-memory pool (16 MiB) when the peer
+        # is on the same host, and the receiver maps that pool and its 1.25 MiB metadata segment for the rest
+        # of its life, long after the sender exits (eclipse-zenoh/zenoh#2787, #1700). Actors come and go, so
+        # the learner grew ~18 MiB per restarted actor (benchmarks/RESULTS.md, Soak): actors send over the link.
+        c.insert_json5("transport/shared_memory/transport_optimization/enabled", "false")
     c.insert_json5("connect/retry", json.dumps({"period_init_ms": 250, "period_max_ms": 2000,
                                                 "period_increase_factor": 2}))  # quick rejoin of a restarted learner
     if cfg.tls_root_ca or cfg.tls_cert or cfg.tls_key:
