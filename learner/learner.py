@@ -96,16 +96,19 @@ class RLFTLearner:
         self.value_params = [p for p in policy.value_head.parameters() if p.requires_grad]
         self.policy_params = [p for p in policy.parameters() if p.requires_grad and id(p) not in head]
         # The policy and the value head are clipped separately (see step).
-        self.optimizer = torch.optim.AdamW(self.policy_params + self.value_params, lr=rl_lr(step, cfg),
-                                           weight_decay=0.0)
+        # Two groups: the policy follows rl_lr's schedule; the value head, fresh at the start of RLFT,
+        # learns at rl.value_lr from the first step, so the baseline is useful within a short budget.
+        self.optimizer = torch.optim.AdamW([{"params": self.policy_params}, {"params": self.value_params}],
+                                           lr=rl_lr(step, cfg), weight_decay=0.0)
 
     def step(self, batch: RLBatch) -> dict[str, float]:
         """Train on one batch; returns loss terms, grad norm, learning rate and the time split [s]."""
         cfg, dev = self.cfg, self.policy.device
         batch = batch.to(dev)
         lr = rl_lr(self.step_count, cfg)
-        for group in self.optimizer.param_groups:
-            group["lr"] = lr
+        policy_group, value_group = self.optimizer.param_groups
+        policy_group["lr"] = lr
+        value_group["lr"] = cfg.rl.value_lr if cfg.rl.value_lr > 0 else lr
         self.policy.train()
         t0 = time.perf_counter()
         with torch.no_grad():

@@ -95,6 +95,8 @@ class ModelConfig:
     max_prompt_tokens: int = _f(320, "prompt tokens kept (truncated beyond)")
     max_output_tokens: int = _f(120, "maximum generated tokens, EOS included")
     hf_model_path: str = _f("", "local directory of a Hugging Face model when backend = hf")
+    grammar_constrained: bool = _f(True, "builtin backend: mask the tokens that cannot continue a well-formed plan "
+                                         "of trajectory.num_waypoints waypoints, in sampling and teacher forcing alike")
 
 
 @dataclass(frozen=True)
@@ -141,6 +143,7 @@ class RLConfig:
     gamma: float = _f(1.0, "discount of the reward-to-go")
     alpha: float = _f(0.3, "KL weight: (1-alpha) pg + alpha KL")
     value_coef: float = _f(0.5, "value-loss coefficient c_v")
+    value_lr: float = _f(1e-3, "learning rate of the value head, constant from the first step; 0 = the policy's")
     kl_estimator: str = _f("exact", "exact (full vocabulary) | k1 | k3")
     temperature: float = _f(1.0, "sampling temperature of the actors")
     importance_clip: float = _f(0.0, "truncate importance weights pi/mu at this value; 0 disables them")

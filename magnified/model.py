@@ -9,6 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from magnified.grammar import PlanGrammar
 from magnified.policy import ForwardOutput, Policy, SampleOutput, finish_sample, pick_token
 
 
@@ -164,9 +165,10 @@ class BuiltinPolicy(Policy):
 
     backend = "builtin"
 
-    def __init__(self, shape: BuiltinShape):
+    def __init__(self, shape: BuiltinShape, grammar: PlanGrammar | None = None):
         super().__init__()
         s = self.shape = shape
+        self.grammar = grammar  # masks tokens that cannot continue a plan, in sample() and forward() alike
         D = s.d_model
         self.patch_embed = nn.Conv2d(3, D, kernel_size=s.patch_px, stride=s.patch_px)
         self.image_pos = nn.Parameter(torch.zeros(1, s.num_image_tokens, D))
@@ -201,12 +203,14 @@ class BuiltinPolicy(Policy):
     @classmethod
     def from_config(cls, cfg: Any, tokenizer: Any) -> "BuiltinPolicy":
         m = cfg.model
+        grammar = (PlanGrammar.from_tokenizer(tokenizer, cfg.trajectory.num_waypoints)
+                   if m.grammar_constrained else None)
         return cls(BuiltinShape(
             vocab_size=tokenizer.vocab_size, bos_id=tokenizer.bos_id, eos_id=tokenizer.eos_id,
             pad_id=tokenizer.pad_id, raster_px=cfg.raster.raster_px, d_model=m.d_model, n_heads=m.n_heads,
             enc_layers=m.enc_layers, dec_layers=m.dec_layers, vit_layers=m.vit_layers, patch_px=m.patch_px,
             mlp_ratio=m.mlp_ratio, dropout=m.dropout, max_prompt_tokens=m.max_prompt_tokens,
-            max_output_tokens=m.max_output_tokens))
+            max_output_tokens=m.max_output_tokens), grammar)
 
     @property
     def vocab_size(self) -> int:
@@ -265,6 +269,8 @@ class BuiltinPolicy(Policy):
         dec_in = torch.cat([bos, target_ids[:, :-1]], dim=1)  # (B, L)
         hidden = self._decode(dec_in, memory)  # (B, L, D)
         logits = self.lm_head(hidden)  # (B, L, V)
+        if self.grammar is not None:
+            logits = self.grammar.constrain_sequence(logits, target_ids)
         values = self.value_head(hidden).squeeze(-1)  # (B, L)
         return ForwardOutput(logits=logits, values=values, hidden=hidden)
 
@@ -281,6 +287,7 @@ class BuiltinPolicy(Policy):
         done = torch.zeros(B, dtype=torch.bool, device=images.device)  # (B,)
         tokens: list[torch.Tensor] = []
         logprobs: list[torch.Tensor] = []
+        state = self.grammar.initial(B, images.device) if self.grammar is not None else None
         if use_cache:
             cross_kv = self._cross_kv(memory)
             hs = s.d_model // s.n_heads
@@ -291,8 +298,12 @@ class BuiltinPolicy(Policy):
             else:
                 h = self._decode(dec_in, memory)  # (B, t+1, D): full recompute, encoder memory reused
             logits = self.lm_head(h[:, -1])  # (B, V)
+            if state is not None:
+                logits = self.grammar.constrain(logits, state)
             token, logprob = pick_token(logits, temperature, greedy, generator)  # (B,), (B,)
             token = token.masked_fill(done, s.pad_id)
+            if state is not None:
+                state = self.grammar.advance(state, token)
             tokens.append(token)
             logprobs.append(logprob)
             done = done | (token == s.eos_id)

@@ -1,0 +1,98 @@
+"""Grammar-constrained decoding: every sampled plan parses, and the mask is the same in teacher forcing."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from magnified.config import load_config
+from magnified.grammar import MASKED_LOGIT, PlanGrammar
+from magnified.policy import build_policy
+from magnified.tokenizer import build_tokenizer
+from magnified.trajectory_text import decode_plan, encode_plan
+
+
+@pytest.fixture(scope="module")
+def tok():
+    return build_tokenizer(load_config("configs/tiny.toml").tokenizer)
+
+
+def policy(num_waypoints: int, constrained: bool):
+    cfg = load_config("configs/tiny.toml")
+    cfg = dataclasses.replace(cfg, trajectory=dataclasses.replace(cfg.trajectory, num_waypoints=num_waypoints),
+                              model=dataclasses.replace(cfg.model, grammar_constrained=constrained))
+    tok = build_tokenizer(cfg.tokenizer)
+    torch.manual_seed(0)
+    return build_policy(cfg, tok, device="cpu").eval(), tok, cfg
+
+
+def inputs(cfg, batch: int):
+    g = torch.Generator().manual_seed(1)
+    px = cfg.raster.raster_px
+    images = torch.randint(0, 256, (batch, px, px, 3), dtype=torch.uint8, generator=g)
+    prompt = torch.randint(300, 400, (batch, 12), generator=g)
+    return images, prompt, torch.ones(batch, 12, dtype=torch.bool)
+
+
+def statuses(out, tok, n: int) -> list[str]:
+    return [decode_plan(tok.decode(out.tokens[r][out.mask[r]].tolist()), n).status for r in range(len(out.tokens))]
+
+
+def test_an_untrained_model_writes_only_parseable_plans_when_constrained():
+    pol, tok, cfg = policy(4, constrained=True)
+    out = pol.sample(*inputs(cfg, 64), max_new_tokens=cfg.model.max_output_tokens, temperature=1.0,
+                     generator=torch.Generator().manual_seed(2))
+    assert statuses(out, tok, 4) == ["ok"] * 64
+    assert bool((out.tokens == tok.eos_id).any(dim=1).all())  # each row ended with EOS
+
+
+def test_the_same_untrained_model_unconstrained_writes_garbage():
+    pol, tok, cfg = policy(4, constrained=False)
+    out = pol.sample(*inputs(cfg, 64), max_new_tokens=cfg.model.max_output_tokens, temperature=1.0,
+                     generator=torch.Generator().manual_seed(2))
+    assert statuses(out, tok, 4).count("ok") < 4  # the constraint, not luck, makes the test above pass
+
+
+def test_sampled_logprobs_equal_teacher_forced_under_the_grammar():
+    pol, tok, cfg = policy(4, constrained=True)
+    images, prompt, mask = inputs(cfg, 16)
+    out = pol.sample(images, prompt, mask, max_new_tokens=cfg.model.max_output_tokens, temperature=1.0,
+                     generator=torch.Generator().manual_seed(3))
+    forced = pol.forward(images, prompt, mask, out.tokens).logprobs_of(out.tokens)
+    torch.testing.assert_close(forced * out.mask, out.logprobs, atol=1e-5, rtol=0)
+
+
+def test_teacher_forcing_masks_exactly_the_off_grammar_tokens(tok):
+    g = PlanGrammar.from_tokenizer(tok, num_waypoints=2)
+    ids = tok.encode(encode_plan(np.array([[3.25, -1.5], [12.0, 45.1]]))).ids + [tok.eos_id]
+    target = torch.tensor([ids])
+    logits = g.constrain_sequence(torch.zeros(1, len(ids), tok.vocab_size), target)  # (1, L, V)
+    allowed = logits[0] > MASKED_LOGIT / 2  # (L, V)
+    assert bool(allowed[torch.arange(len(ids)), target[0]].all())  # the target itself is never masked
+    assert not bool(allowed[0, tok.eos_id])  # no empty plan
+    assert not bool(allowed[0, tok.encode(" and ").ids[0]])
+    assert allowed[-1].sum().item() == 1  # after the last waypoint: EOS only
+    first_sep = tok.decode(ids).index(" and ")
+    before_sep = [i for i in range(len(ids)) if tok.decode(ids[:i]) == tok.decode(ids)[:first_sep]][0]
+    assert bool(allowed[before_sep, tok.encode(" and ").ids[0]]) and not bool(allowed[before_sep, tok.eos_id])
+
+
+def test_a_target_outside_the_language_switches_the_constraint_off_instead_of_minus_inf(tok):
+    g = PlanGrammar.from_tokenizer(tok, num_waypoints=2)
+    ids = tok.encode("1234.5, 1 and 2.00, 3.00 and 4.00, 5.00").ids + [tok.eos_id]  # 4 digits, 1 decimal, 3 points
+    logits = g.constrain_sequence(torch.zeros(1, len(ids), tok.vocab_size), torch.tensor([ids]))
+    logp = torch.log_softmax(logits, dim=-1)[0, torch.arange(len(ids)), torch.tensor(ids)]
+    assert bool(torch.isfinite(logp).all()) and logp.min().item() > -20
+    assert (logits[0, -1] > MASKED_LOGIT / 2).all()  # dead: nothing masked any more
+
+
+def test_a_kl_between_two_constrained_distributions_is_finite(tok):
+    g = PlanGrammar.from_tokenizer(tok, num_waypoints=3)
+    ids = tok.encode(encode_plan(np.array([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]]))).ids + [tok.eos_id]
+    target = torch.tensor([ids])
+    p = torch.log_softmax(g.constrain_sequence(torch.randn(1, len(ids), tok.vocab_size), target), -1)
+    q = torch.log_softmax(g.constrain_sequence(torch.randn(1, len(ids), tok.vocab_size), target), -1)
+    kl = (p.exp() * (p - q)).sum(-1)
+    assert bool(torch.isfinite(kl).all()) and bool((kl >= -1e-6).all())
