@@ -14,7 +14,7 @@ TOKENIZER_FILE = "tokenizer.json"
 BUILTIN_FORMAT = "magnified-builtin-tokenizer"
 BUILTIN_VERSION = 1
 SPECIAL_TOKENS = ("<pad>", "<bos>", "<eos>", "<unk>")
-MAX_INT_PIECE = 299  # [-299, 299] integer parts are single tokens (8 s at 30 m/s is 240 m)
+MAX_INT_PIECE = 99  # [-99, 99] integer parts are single tokens
 MAX_COMMA_INT_PIECE = 29  # ", -29" .. ", 29": the y of a waypoint, with its comma, is one token
 
 
@@ -46,7 +46,7 @@ def _split_pattern(phrases: list[str]) -> re.Pattern:
     """Pre-tokenizer: comma-number, phrase (longest first), integer part, fraction, any one char."""
     alternatives = "|".join(re.escape(p) for p in sorted(phrases, key=len, reverse=True))
     phrase = f"(?:{alternatives})|" if alternatives else ""
-    return re.compile(rf", -?[0-9]{{1,3}}|{phrase}-?[0-9]{{1,3}}|\.[0-9]{{1,2}}|.", re.DOTALL)
+    return re.compile(rf", -?[0-9]{{1,2}}|{phrase}-?[0-9]{{1,2}}|\.[0-9]{{1,2}}|.", re.DOTALL)
 
 
 def _utf8(text: str) -> bytes:
@@ -85,7 +85,7 @@ class BuiltinTokenizer:
         self._id_bytes = [b""] * self.num_special + [bytes([b]) for b in range(256)] + [_utf8(p) for p in pieces]
         self._id_chars = [0] * self.num_special + [1] * 256 + [len(p) for p in pieces]
         self._special_ids = set(range(self.num_special))
-        numeric = re.compile(r"(?:, )?-?[0-9]{1,3}|\.[0-9]{1,2}")
+        numeric = re.compile(r"(?:, )?-?[0-9]{1,2}|\.[0-9]{1,2}")
         self._pattern = _split_pattern([p for p in pieces if not numeric.fullmatch(p)])
         self._max_piece = max((len(p) for p in pieces), default=1)
 

@@ -77,7 +77,7 @@ def test_builtin_round_trip_edge_cases():
 
 def test_builtin_vocabulary_and_tokens_per_waypoint():
     tok = BuiltinTokenizer()
-    assert tok.vocab_size < 1100
+    assert tok.vocab_size < 1000
     assert len({tok.pad_id, tok.bos_id, tok.eos_id}) == 3
     plans = random_plans(200)
     per_waypoint = np.mean([len(tok.encode(p).ids) / 16 for p in plans])
@@ -85,9 +85,6 @@ def test_builtin_vocabulary_and_tokens_per_waypoint():
     enc = tok.encode("4.87, -0.44 and ")
     assert [tok.decode([i]) for i in enc.ids] == ["4", ".87", ", -0", ".44", " and "]
     assert len(tok.encode("-12.34").ids) == 2
-    # 3-digit integer parts are one token: "14" + "9" -> "15" + "9" needed a carry the model got wrong
-    assert [tok.decode([i]) for i in tok.encode("149.01, 0.00 and 159.09, 245.50").ids] == [
-        "149", ".01", ", 0", ".00", " and ", "159", ".09", ", ", "245", ".50"]
 
 
 def test_builtin_save_load_and_detection(tmp_path):
