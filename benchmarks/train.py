@@ -50,7 +50,7 @@ def main() -> None:
     tmask = torch.ones_like(target, dtype=torch.bool)
 
     def step() -> None:
-        loss = sft_loss(policy(images, prompt, pmask, target).logits, target, tmask)
+        loss = sft_loss(policy(images, prompt, pmask, target, constrained=False).logits, target, tmask)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)

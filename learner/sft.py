@@ -325,7 +325,8 @@ def train_sft(cfg: Config, scenes_glob: str, out_dir: str | Path, eval_glob: str
                 group["lr"] = lr
             batch = to_device(batch, device)
             with autocast:
-                fwd = policy(batch["images"], batch["prompt_ids"], batch["prompt_mask"], batch["target_ids"])
+                fwd = policy(batch["images"], batch["prompt_ids"], batch["prompt_mask"], batch["target_ids"],
+                             constrained=False)  # plain cross-entropy; the grammar acts when decoding
                 loss = sft_loss(fwd.logits, batch["target_ids"], batch["target_mask"])
             optimizer.zero_grad(set_to_none=True)
             loss.backward()

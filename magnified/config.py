@@ -95,13 +95,14 @@ class ModelConfig:
     max_prompt_tokens: int = _f(320, "prompt tokens kept (truncated beyond)")
     max_output_tokens: int = _f(120, "maximum generated tokens, EOS included")
     hf_model_path: str = _f("", "local directory of a Hugging Face model when backend = hf")
-    grammar_constrained: bool = _f(True, "builtin backend: mask the tokens that cannot continue a well-formed plan "
-                                         "of trajectory.num_waypoints waypoints, in sampling and teacher forcing alike")
+    grammar_constrained: bool = _f(True, "builtin backend: when decoding, mask the tokens that cannot continue a "
+                                         "well-formed plan of trajectory.num_waypoints waypoints within "
+                                         "trajectory.max_speed_mps; RL's teacher-forced pass uses the same mask")
 
 
 @dataclass(frozen=True)
 class SFTConfig:
-    steps: int = _f(1000, "training steps")
+    steps: int = _f(1500, "training steps")
     batch_size: int = _f(32, "scenes per step")
     lr_peak: float = _f(2e-3, "peak learning rate after warm-up")
     warmup_steps: int = _f(150, "linear warm-up steps")

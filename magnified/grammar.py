@@ -15,6 +15,7 @@ that large would wreck training). A sampler with the same grammar never writes s
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -76,6 +77,28 @@ class _Automaton:
     def num_states(self) -> int:
         return len(self.names)
 
+    def numeric(self, s: int, text: str) -> tuple[int, bool, bool, int, int, bool]:
+        """What text, read from state s, does to an integer part: (coord 0 = x, 1 = y, -1 = none,
+        starts a new number, that number is negative, digits appended as a value, how many, ends the
+        integer part with its "."). Only the last number the text touches counts (the built-in
+        vocabulary has no piece that spans two)."""
+        coord, starts, neg, val, n, ends = -1, False, False, 0, 0, False
+        for c in text:
+            nxt = self.edges.get(s, {}).get(c)
+            if nxt is None:
+                break
+            name = self.names[nxt]
+            if name[0] in "xy" and name[1:] in ("-", "int1", "int2", "int3", "."):
+                k = "xy".index(name[0])
+                if name[1:] == "-" or (name[1:] == "int1" and self.names[s][1:] != "-"):
+                    coord, starts, neg, val, n, ends = k, True, name[1:] == "-", 0, 0, False
+                if name[1:].startswith("int"):
+                    coord, val, n = k, val * 10 + int(c), n + 1
+                elif name[1:] == ".":
+                    coord, ends = k, True
+            s = nxt
+        return coord, starts, neg, val, n, ends
+
     def run(self, s: int, text: str) -> tuple[int, int, bool]:
         """(state after text, separators completed, whether it passed through a separator state)."""
         completed, entered = 0, False
@@ -91,21 +114,44 @@ class _Automaton:
         return s, completed, entered
 
 
+@dataclass(frozen=True)
+class GrammarState:
+    """Where each of B rows is: automaton state s and separators consumed seps (B,) int64; the
+    integer part being written: magnitude val (B,) float32, neg (B,) bool, digits (B,) int64; the
+    current waypoint's x integer part (B,) and the previous waypoint's (x, y) integer parts prev (B, 2)."""
+
+    s: torch.Tensor
+    seps: torch.Tensor
+    val: torch.Tensor
+    neg: torch.Tensor
+    digits: torch.Tensor
+    x: torch.Tensor
+    prev: torch.Tensor
+
+
 class PlanGrammar:
     """Token masks for plans of `num_waypoints` waypoints, built from a tokenizer's token texts.
 
-    State of a row: (automaton state (B,) int64, separators consumed (B,) int64).
+    With max_step_m > 0 the mask also keeps each waypoint near the one before it (the first: near
+    the ego at the origin): an integer part that can no longer end within max_step_m (+1 m for the
+    fraction) of the previous waypoint's, coordinate by coordinate, is masked. That is the check of
+    `trajectory_text.check_plausible` moved into decoding, where it costs no rollout: "149.01 and
+    15.09" (a digit dropped) cannot be written, the "9" after "15" is then the only way on.
     """
 
-    def __init__(self, token_texts: list[str | None], eos_id: int, num_waypoints: int, decimals: int = 2) -> None:
+    def __init__(self, token_texts: list[str | None], eos_id: int, num_waypoints: int, decimals: int = 2,
+                 max_step_m: float = 0.0) -> None:
         if num_waypoints < 1:
             raise ValueError(f"grammar: num_waypoints must be >= 1, got {num_waypoints}")
         a = self.automaton = _Automaton(decimals)
-        self.eos_id, self.num_waypoints = eos_id, num_waypoints
+        self.eos_id, self.num_waypoints, self.max_step_m = eos_id, num_waypoints, float(max_step_m)
         S, V = a.num_states, len(token_texts)
         nxt = np.full((S, V), a.dead, dtype=np.int64)
         inc = np.zeros((S, V), dtype=np.int64)
         enters_sep = np.zeros((S, V), dtype=bool)
+        coord = np.full((S, V), -1, dtype=np.int64)
+        starts, neg, ends = (np.zeros((S, V), dtype=bool) for _ in range(3))
+        app_val, app_len = np.zeros((S, V), dtype=np.float32), np.zeros((S, V), dtype=np.int64)
         for s in range(S):
             if s in (a.dead, a.finished):
                 nxt[s] = s
@@ -113,52 +159,101 @@ class PlanGrammar:
             for t, text in enumerate(token_texts):
                 if text:  # special tokens (None or "") never continue a plan
                     nxt[s, t], inc[s, t], enters_sep[s, t] = a.run(s, text)
+                    coord[s, t], starts[s, t], neg[s, t], app_val[s, t], app_len[s, t], ends[s, t] = a.numeric(s, text)
+        numeric = {"coord": coord, "starts": starts, "neg": neg, "ends": ends, "app_val": app_val,
+                   "app_pow": (10.0 ** app_len).astype(np.float32), "app_len": app_len}
         allowed = nxt != a.dead
         allowed[a.dead] = allowed[a.finished] = True
         allowed[:, eos_id] = False  # EOS is decided with the counter, in mask()
         nxt[:, eos_id] = a.finished
         self._tables = {"next": torch.from_numpy(nxt), "inc": torch.from_numpy(inc),
-                        "enters_sep": torch.from_numpy(enters_sep), "allowed": torch.from_numpy(allowed)}
+                        "enters_sep": torch.from_numpy(enters_sep), "allowed": torch.from_numpy(allowed),
+                        **{k: torch.from_numpy(v) for k, v in numeric.items()}}
         self._device_tables: dict[torch.device, dict[str, torch.Tensor]] = {}
 
     @classmethod
-    def from_tokenizer(cls, tokenizer: Any, num_waypoints: int, decimals: int = 2) -> "PlanGrammar":
+    def from_tokenizer(cls, tokenizer: Any, num_waypoints: int, decimals: int = 2,
+                       max_step_m: float = 0.0) -> "PlanGrammar":
         special = {tokenizer.pad_id, tokenizer.bos_id, tokenizer.eos_id, getattr(tokenizer, "unk_id", -1)}
         texts = [None if i in special else tokenizer.decode([i]) for i in range(tokenizer.vocab_size)]
-        return cls(texts, tokenizer.eos_id, num_waypoints, decimals)
+        return cls(texts, tokenizer.eos_id, num_waypoints, decimals, max_step_m)
 
     def _t(self, device: torch.device) -> dict[str, torch.Tensor]:
         if device not in self._device_tables:
             self._device_tables[device] = {k: v.to(device) for k, v in self._tables.items()}
         return self._device_tables[device]
 
-    def initial(self, batch: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-        """The state before the first output token."""
-        start = torch.full((batch,), self.automaton.start, dtype=torch.int64, device=device)
-        return start, torch.zeros(batch, dtype=torch.int64, device=device)
+    def initial(self, batch: int, device: torch.device) -> GrammarState:
+        """The state before the first output token: the ego at the origin."""
+        z = torch.zeros(batch, dtype=torch.float32, device=device)  # integers < 1000: exact
+        return GrammarState(s=torch.full((batch,), self.automaton.start, dtype=torch.int64, device=device),
+                            seps=torch.zeros(batch, dtype=torch.int64, device=device), val=z.clone(),
+                            neg=torch.zeros(batch, dtype=torch.bool, device=device),
+                            digits=torch.zeros(batch, dtype=torch.int64, device=device), x=z.clone(),
+                            prev=torch.zeros(batch, 2, dtype=torch.float32, device=device))
 
-    def mask(self, state: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    def _number_after(self, state: GrammarState, t: dict[str, torch.Tensor]):
+        """For every token: (coord, ends, magnitude, negative, digits) of the integer part it leaves (B, V)."""
+        s = state.s
+        starts, coord = t["starts"][s], t["coord"][s]  # (B, V)
+        val = torch.where(starts, t["app_val"][s], state.val[:, None] * t["app_pow"][s] + t["app_val"][s])
+        neg = torch.where(starts, t["neg"][s], state.neg[:, None])
+        digits = torch.where(starts, t["app_len"][s], state.digits[:, None] + t["app_len"][s])
+        return coord, t["ends"][s], val, neg, digits
+
+    def _plausible(self, state: GrammarState, t: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(B, V) bool: the integer part each token leaves can still end within max_step_m of the
+        previous waypoint's (per coordinate, with 1 m for the fractions)."""
+        coord, ends, val, neg, digits = self._number_after(state, t)
+        prev = state.prev.gather(1, coord.clamp(min=0))  # (B, V)
+        reach = self.max_step_m + 1.0
+        lo, hi = prev - reach, prev + reach  # the signed integer part must fall in [lo, hi]
+        ok = torch.zeros_like(ends)
+        for extra in range(MAX_INT_DIGITS + 1):  # the number ends after `extra` more digits
+            scale = 10.0 ** extra
+            can = (digits + extra <= MAX_INT_DIGITS) & ((digits + extra) >= 1) & (~ends | (extra == 0))
+            m_lo, m_hi = val * scale, val * scale + scale - 1  # magnitudes reachable
+            s_lo = torch.where(neg, -m_hi, m_lo)
+            s_hi = torch.where(neg, -m_lo, m_hi)
+            ok |= can & (s_lo <= hi) & (s_hi >= lo)
+        return ok | (coord < 0)
+
+    def mask(self, state: GrammarState) -> torch.Tensor:
         """(B, V) bool: the tokens that keep each row in the language."""
-        s, seps = state
+        s, seps = state.s, state.seps
         t, a = self._t(s.device), self.automaton
         last = seps >= self.num_waypoints - 1  # (B,) no separator may follow
         allowed = t["allowed"][s] & ~(t["enters_sep"][s] & last[:, None])  # (B, V)
+        if self.max_step_m > 0:
+            near = allowed & self._plausible(state, t)
+            allowed = torch.where(near.any(dim=1, keepdim=True), near, allowed)  # never an empty row
         free = (s == a.dead) | (s == a.finished)
         allowed[:, self.eos_id] = free | ((s == a.waypoint_done) & last)
         return allowed
 
-    def advance(self, state: tuple[torch.Tensor, torch.Tensor], tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The state after each row's token (B,) int64; a token outside the mask leads off the language."""
-        s, seps = state
+    def advance(self, state: GrammarState, tokens: torch.Tensor, mask: torch.Tensor | None = None) -> GrammarState:
+        """The state after each row's token (B,) int64; a token outside the mask (mask(state), when
+        not given) leads off the language."""
+        s, seps = state.s, state.seps
         t, a = self._t(s.device), self.automaton
-        outside = ~self.mask(state).gather(1, tokens[:, None]).squeeze(1)  # (B,)
+        mask = self.mask(state) if mask is None else mask
+        outside = ~mask.gather(1, tokens[:, None]).squeeze(1)  # (B,)
         new_s = t["next"][s, tokens]
         new_s = torch.where(outside & (new_s != a.finished), torch.full_like(new_s, a.dead), new_s)
-        return new_s, seps + t["inc"][s, tokens]
+        coord, ends, val, neg, digits = (v.gather(1, tokens[:, None]).squeeze(1) for v in self._number_after(state, t))
+        touched = coord >= 0
+        signed = torch.where(neg, -val, val)
+        x = torch.where(touched & ends & (coord == 0), signed, state.x)
+        y_done = touched & ends & (coord == 1)
+        prev = torch.where(y_done[:, None], torch.stack([x, signed], dim=1), state.prev)
+        return GrammarState(s=new_s, seps=seps + t["inc"][s, tokens], val=torch.where(touched, val, state.val),
+                            neg=torch.where(touched, neg, state.neg),
+                            digits=torch.where(touched, digits, state.digits), x=x, prev=prev)
 
-    def constrain(self, logits: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
-        """logits (B, V) of one decoding step -> masked logits."""
-        return logits.masked_fill(~self.mask(state), MASKED_LOGIT)
+    def constrain(self, logits: torch.Tensor, state: GrammarState) -> tuple[torch.Tensor, torch.Tensor]:
+        """logits (B, V) of one decoding step -> (masked logits, the mask (B, V) bool for advance)."""
+        mask = self.mask(state)
+        return logits.masked_fill(~mask, MASKED_LOGIT), mask
 
     def constrain_sequence(self, logits: torch.Tensor, target_ids: torch.Tensor) -> torch.Tensor:
         """Teacher-forced logits (B, L, V), position j predicting target_ids[:, j] -> masked logits."""
@@ -169,5 +264,5 @@ class PlanGrammar:
             m = self.mask(state)  # (B, V)
             outside = ~m.gather(1, target_ids[:, j, None])  # (B, 1): this token leaves the language
             masks.append(m | outside)
-            state = self.advance(state, target_ids[:, j])
+            state = self.advance(state, target_ids[:, j], m)
         return logits.masked_fill(~torch.stack(masks, dim=1), MASKED_LOGIT)

@@ -176,7 +176,7 @@ class HFPolicy(Policy):
     # ------------------------------------------------------------------ forward / sample
 
     def forward(self, images: torch.Tensor, prompt_ids: torch.Tensor, prompt_mask: torch.Tensor,
-                target_ids: torch.Tensor) -> ForwardOutput:
+                target_ids: torch.Tensor, constrained: bool = True) -> ForwardOutput:  # no constraint here
         pre = self.encode(images, prompt_ids, prompt_mask)
         B, L = target_ids.shape
         ids = torch.cat([pre.input_ids, target_ids[:, :-1]], dim=1)  # (B, T + L - 1)

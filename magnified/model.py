@@ -203,7 +203,9 @@ class BuiltinPolicy(Policy):
     @classmethod
     def from_config(cls, cfg: Any, tokenizer: Any) -> "BuiltinPolicy":
         m = cfg.model
-        grammar = (PlanGrammar.from_tokenizer(tokenizer, cfg.trajectory.num_waypoints)
+        traj = cfg.trajectory
+        grammar = (PlanGrammar.from_tokenizer(tokenizer, traj.num_waypoints,
+                                              max_step_m=max(traj.max_speed_mps, 0.0) / traj.output_hz)
                    if m.grammar_constrained else None)
         return cls(BuiltinShape(
             vocab_size=tokenizer.vocab_size, bos_id=tokenizer.bos_id, eos_id=tokenizer.eos_id,
@@ -263,13 +265,13 @@ class BuiltinPolicy(Policy):
         return self.dec_ln(x)
 
     def forward(self, images: torch.Tensor, prompt_ids: torch.Tensor, prompt_mask: torch.Tensor,
-                target_ids: torch.Tensor) -> ForwardOutput:
+                target_ids: torch.Tensor, constrained: bool = True) -> ForwardOutput:
         memory = self.encode(images, prompt_ids, prompt_mask)
         bos = target_ids.new_full((target_ids.shape[0], 1), self.shape.bos_id)  # (B, 1)
         dec_in = torch.cat([bos, target_ids[:, :-1]], dim=1)  # (B, L)
         hidden = self._decode(dec_in, memory)  # (B, L, D)
         logits = self.lm_head(hidden)  # (B, L, V)
-        if self.grammar is not None:
+        if self.grammar is not None and constrained:
             logits = self.grammar.constrain_sequence(logits, target_ids)
         values = self.value_head(hidden).squeeze(-1)  # (B, L)
         return ForwardOutput(logits=logits, values=values, hidden=hidden)
@@ -299,11 +301,11 @@ class BuiltinPolicy(Policy):
                 h = self._decode(dec_in, memory)  # (B, t+1, D): full recompute, encoder memory reused
             logits = self.lm_head(h[:, -1])  # (B, V)
             if state is not None:
-                logits = self.grammar.constrain(logits, state)
+                logits, allowed = self.grammar.constrain(logits, state)
             token, logprob = pick_token(logits, temperature, greedy, generator)  # (B,), (B,)
             token = token.masked_fill(done, s.pad_id)
             if state is not None:
-                state = self.grammar.advance(state, token)
+                state = self.grammar.advance(state, token, allowed)
             tokens.append(token)
             logprobs.append(logprob)
             done = done | (token == s.eos_id)

@@ -85,8 +85,14 @@ class Policy(nn.Module, abc.ABC):
 
     @abc.abstractmethod
     def forward(self, images: torch.Tensor, prompt_ids: torch.Tensor, prompt_mask: torch.Tensor,
-                target_ids: torch.Tensor) -> ForwardOutput:
-        """Teacher-forced pass: decoder input is BOS + target_ids[:, :-1]."""
+                target_ids: torch.Tensor, constrained: bool = True) -> ForwardOutput:
+        """Teacher-forced pass: decoder input is BOS + target_ids[:, :-1].
+
+        constrained: apply the backend's decoding constraint (the built-in plan grammar) to the
+        logits, as `sample` does, so log-probs and KL match what was sampled (RL). SFT trains on
+        the unconstrained logits (plain cross-entropy; the constraint is a decoding-time choice).
+        A backend without a constraint ignores it.
+        """
 
     def extra_files(self) -> dict[str, bytes]:
         """Backend files a checkpoint must hold besides model.safetensors (e.g. an HF config)."""

@@ -96,7 +96,7 @@ def fixed_batch_loss(policy, cfg, tok, glob):
     ds = SceneDataset(glob)
     b = {k: torch.from_numpy(v) for k, v in collate([make_example(ds[i], cfg, tok) for i in range(8)], tok.pad_id).items()}
     with torch.no_grad():
-        out = policy(b["images"], b["prompt_ids"], b["prompt_mask"], b["target_ids"])
+        out = policy(b["images"], b["prompt_ids"], b["prompt_mask"], b["target_ids"], constrained=False)
     return float(sft_loss(out.logits, b["target_ids"], b["target_mask"]))
 
 
@@ -123,8 +123,7 @@ def test_tiny_sft_lowers_loss_and_writes_everything(scenes, tmp_path):
     changed = [n for (n, a), (_, b) in zip(init.named_parameters(), trained.named_parameters()) if not torch.equal(a, b)]
     assert len(changed) > 0.9 * len(list(init.parameters()))
     before, after = fixed_batch_loss(init, cfg, tok, scenes[0]), fixed_batch_loss(trained, cfg, tok, scenes[0])
-    # The loss is over the grammar's allowed tokens (model.grammar_constrained), so it starts near 4, not ln V.
-    assert after < 0.95 * before, (before, after)
+    assert after < before - 0.5, (before, after)
 
 
 def test_resume_after_kill_continues_step_schedule_and_data(scenes, tmp_path):

@@ -96,3 +96,30 @@ def test_a_kl_between_two_constrained_distributions_is_finite(tok):
     q = torch.log_softmax(g.constrain_sequence(torch.randn(1, len(ids), tok.vocab_size), target), -1)
     kl = (p.exp() * (p - q)).sum(-1)
     assert bool(torch.isfinite(kl).all()) and bool((kl >= -1e-6).all())
+
+
+def test_the_plausibility_mask_forbids_a_dropped_digit_and_keeps_a_plausible_plan(tok):
+    plan = "25.00, 0.00 and 50.00, 0.00 and 75.00, 0.00 and 100.00, 0.00 and 125.00, 0.00 and 149.01, 0.00 and 159.09, 0.00"
+    g = PlanGrammar.from_tokenizer(tok, num_waypoints=7, max_step_m=30.0)  # 60 m/s at 2 Hz
+    ids = tok.encode(plan).ids
+    pieces = [tok.decode([i]) for i in ids]
+    state = g.initial(1, torch.device("cpu"))
+    masks = []
+    for i in ids:
+        masks.append(g.mask(state)[0])
+        state = g.advance(state, torch.tensor([i]))
+    assert int(state.s[0]) == g.automaton.waypoint_done  # every token of the plausible plan was allowed
+    assert bool(masks[0][tok.encode("25").ids[0]]) and not bool(masks[0][tok.encode("45").ids[0]])  # <= 31 m from the ego
+    after_15 = pieces.index("15") + 1  # after 149.01 (20 m/s): "15" must go on as 15x, never end as 15.09
+    assert bool(masks[after_15][tok.encode("9").ids[0]])
+    assert not bool(masks[after_15][tok.encode(".09").ids[0]])
+    assert not bool(masks[pieces.index("15")][tok.encode("-1").ids[0]])  # nor jump back behind the ego
+    after_12 = pieces.index("12") + 1  # after 100.00: "12" + "5", and 12.xx is 88 m back: masked
+    assert pieces[after_12] == "5" and not bool(masks[after_12][tok.encode(".00").ids[0]])
+
+
+def test_without_a_step_limit_the_grammar_allows_any_jump(tok):
+    g = PlanGrammar.from_tokenizer(tok, num_waypoints=3, max_step_m=0.0)
+    ids = tok.encode("9.50, 0.00 and 149.01, 0.00 and 15.09, 0.00").ids
+    logits = g.constrain_sequence(torch.zeros(1, len(ids), tok.vocab_size), torch.tensor([ids]))
+    assert bool((logits[0, torch.arange(len(ids)), torch.tensor(ids)] == 0).all())
