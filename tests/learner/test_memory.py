@@ -64,10 +64,10 @@ def test_learner_maps_nothing_per_killed_actor():
     from magnified.rollout import RolloutLimits
     from magnified.transport import LearnerEndpoint, open_session
 
-    port, per_actor, generations = free_port(), 20, 3
+    port, per_actor, generations = free_port(), 20, 4
     with open_session(_transport(port), "learner") as session, \
             LearnerEndpoint(session, RUN, limits=RolloutLimits(), queue_size=8) as endpoint:
-        before = _shm_mappings()
+        before, mapped = _shm_mappings(), []  # the learner's shared-memory mappings, then after each generation
         for g in range(generations):
             actor = subprocess.Popen([sys.executable, "-c", ACTOR, str(port), f"actor{g}", str(per_actor),
                                       str(ROOT / "configs" / "tiny.toml"), RUN], cwd=ROOT, env=child_env("1"),
@@ -84,6 +84,10 @@ def test_learner_maps_nothing_per_killed_actor():
             finally:
                 os.killpg(actor.pid, signal.SIGKILL)
                 actor.wait()
-        after = _shm_mappings()
+            mapped.append(_shm_mappings())
     assert endpoint.stats().accepted == generations * per_actor * 4
-    assert after - before == set(), f"the learner still maps segments of killed actors: {sorted(after - before)}"
+    # Before the fix each killed actor left its 16 MiB pool and its metadata segment mapped in the learner
+    # (2 per generation). One segment may appear once, at a varying moment: the learner's own pool, which Zenoh
+    # sets up lazily (seen in about one run in three). So: at most one new segment over all the generations.
+    grown = mapped[-1] - before
+    assert len(grown) <= 1, f"the learner still maps segments of killed actors: {sorted(grown)}"
