@@ -205,7 +205,8 @@ class Runner:
         return self.logs / (step.name.replace("/", "__") + ".log")
 
     def start(self, step: Step) -> subprocess.Popen | None:
-        argv = resolve(step.argv)
+        # A dry run cannot know the checkpoints of runs it did not make: it shows them as `@RUN`.
+        argv = list(step.argv) if self.dry_run else resolve(step.argv)
         if step.resumable and list((step.out / "checkpoints").glob("step_*")):
             argv.append("--resume")
         print(f"  start {step.name}: {shlex.join(argv[1:])}", flush=True)

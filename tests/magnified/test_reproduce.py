@@ -79,6 +79,9 @@ def test_plan_counts_the_whole_grid_and_resumes_interrupted_training(tmp_path, c
     fresh = by_name["sft/sft_s0"]
     runner.start(fresh)
     assert "--resume" not in capsys.readouterr().out, "a run without checkpoints starts fresh"
+    # A dry run of a fresh grid shows the RLFT init as @RUN, since that SFT run has no checkpoint yet.
+    assert runner.start(rl) is None
+    assert f"--init @{by_name['sft/sft_s1'].out}" in capsys.readouterr().out
 
 
 def fake_eval(root: Path, name: str, seed, loop: str, **metrics) -> None:
