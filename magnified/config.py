@@ -137,7 +137,7 @@ class RewardConfig:
 
 @dataclass(frozen=True)
 class RLConfig:
-    steps: int = _f(80, "learner steps")
+    steps: int = _f(50, "learner steps")
     batch_size: int = _f(64, "rollouts per learner step")
     lr_peak: float = _f(1e-4, "peak learning rate")
     warmup_frac: float = _f(0.2, "share of steps with linear warm-up, then constant")
