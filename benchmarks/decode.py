@@ -78,15 +78,25 @@ def main() -> None:
         assert out.tokens.shape[1] == n_out
         return out
 
-    assert torch.equal(run(True).tokens, run(False).tokens), "cached and recomputed greedy decoding differ"
-    cached = args.batch * n_out / timed(lambda: run(True), args.repeats)
-    full = args.batch * n_out / timed(lambda: run(False), args.repeats)
+    grammar = policy.grammar  # the plan grammar (model.grammar_constrained) masks tokens at every step
+    rates = {}
+    for label, g_on in (("no grammar", False), ("with the plan grammar", True)):
+        if g_on and grammar is None:
+            continue
+        policy.grammar = grammar if g_on else None
+        assert torch.equal(run(True).tokens, run(False).tokens), "cached and recomputed greedy decoding differ"
+        rates[label] = (args.batch * n_out / timed(lambda: run(True), args.repeats),
+                        args.batch * n_out / timed(lambda: run(False), args.repeats))
+    policy.grammar = grammar
     print(f"builtin model: {policy.num_parameters() / 1e6:.2f} M params, batch {args.batch}, prompt "
           f"{args.prompt_tokens} + {policy.shape.num_image_tokens} image tokens, {n_out} output tokens, "
           f"{args.threads} threads")
-    print(f"  KV-cached sample:   {cached:8.0f} tokens/s")
-    print(f"  full recompute:     {full:8.0f} tokens/s  (encoder once, decoder re-run over the prefix each step)")
-    print(f"  speed-up:           {cached / full:8.1f}x")
+    for label, (cached_l, full_l) in rates.items():
+        print(f"  {label}:")
+        print(f"    KV-cached sample:   {cached_l:8.0f} tokens/s")
+        print(f"    full recompute:     {full_l:8.0f} tokens/s  (encoder once, decoder re-run over the prefix each step)")
+        print(f"    speed-up:           {cached_l / full_l:8.1f}x")
+    cached, full = rates["no grammar"]
     if not args.no_hf:
         m = cfg.model
         layers = m.vit_layers + m.enc_layers + m.dec_layers
@@ -94,9 +104,11 @@ def main() -> None:
                                                  n_out, args.batch, m.d_model, layers, m.n_heads, args.repeats)
         print(f"  transformers generate (random GPT-2, {hf_params / 1e6:.2f} M params, {layers} layers x "
               f"{m.d_model}, same context): {hf:8.0f} tokens/s; builtin cached / generate = {cached / hf:.2f}x")
-    print(json.dumps({"name": "decode_kv_cache_tokens_per_s", "value": round(cached, 1), "unit": "tokens/s",
-                      "baseline": "full recompute (same model, same run)", "baseline_value": round(full, 1),
-                      "ratio": round(cached / full, 2)}))
+    for label, (cached_l, full_l) in rates.items():
+        name = "decode_kv_cache_tokens_per_s" + ("" if label == "no grammar" else "_grammar")
+        print(json.dumps({"name": name, "value": round(cached_l, 1), "unit": "tokens/s",
+                          "baseline": f"full recompute (same model, same run, {label})",
+                          "baseline_value": round(full_l, 1), "ratio": round(cached_l / full_l, 2)}))
 
 
 if __name__ == "__main__":
