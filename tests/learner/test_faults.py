@@ -224,17 +224,11 @@ def test_learner_crash_resumes_optimizer_and_versions(tiny_run, tmp_path):
 # A peer that sends weight queries and then hangs (SIGSTOP) without reading the replies: the learner's
 # replies to it back up in its transport.
 STUCK_PULLER = r"""
-import os, signal, sys, time, zenoh
+import os, signal, sys, zenoh
+from tests.bare_peer import open_bare_peer, wait_for_learner
 port, run = sys.argv[1], sys.argv[2]
-conf = zenoh.Config()
-conf.insert_json5("mode", '"peer"')
-conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
-conf.insert_json5("scouting/multicast/enabled", "false")
-session = zenoh.open(conf)
-deadline = time.monotonic() + 30
-while not list(session.liveliness().get(f"magnified/{run}/learner", timeout=1.0)):
-    assert time.monotonic() < deadline, "no learner"
-    time.sleep(0.2)
+session = open_bare_peer(port)
+wait_for_learner(session, run, timeout=30)
 pending = [session.get(f"magnified/{run}/weights", timeout=60, congestion_control=zenoh.CongestionControl.BLOCK)
            for _ in range(40)]
 os.kill(os.getpid(), signal.SIGSTOP)

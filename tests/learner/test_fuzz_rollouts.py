@@ -263,6 +263,7 @@ def test_the_generator_is_reproducible():
 # tiny_run is the shared module fixture: tiny scenes and a tiny SFT checkpoint.
 from test_rlft_processes import (finish, free_port, start_actors, start_learner, stop,  # noqa: E402
                                  tiny_run)  # noqa: F401
+from tests.bare_peer import open_bare_peer  # noqa: E402
 from tests.processes import Drained, wait_for  # noqa: E402
 
 MAX_STEPS = 24  # the 10,000 messages take about 5 steps of a loaded 2-core machine; the rest is margin
@@ -330,16 +331,6 @@ def test_learner_rejects_and_counts_fuzz_while_an_actor_trains_it(tiny_run, tmp_
 # ----------------------------------------------------------------------------- the publisher process
 
 
-def _open_session(port: int):
-    import zenoh
-
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(conf)
-
-
 def _learner_steps(session, run: str) -> Callable[[], int]:
     """Follow the learner's status puts; returns a function giving the latest step seen (-1 before any)."""
     latest = {"step": -1}
@@ -363,7 +354,7 @@ def publish(port: int, run: str, n: int, vocab_size: int, wait_s: float = 180.0)
     expected = Counter()
     for msg in payloads:
         expected.update(decode_from_key(msg.payload, target.limits, run, target.actor_id)[1])
-    with _open_session(port) as session:
+    with open_bare_peer(port) as session:
         step = _learner_steps(session, run)
         pub = session.declare_publisher(f"magnified/{run}/rollouts/{target.actor_id}",
                                         congestion_control=zenoh.CongestionControl.BLOCK,

@@ -93,16 +93,10 @@ def test_actor_kill_restart_learner_and_junk_messages(tiny_run, tmp_path):
 
 JUNK = r"""
 import os, sys, time, zenoh
+from tests.bare_peer import open_bare_peer, wait_for_learner
 port, run = sys.argv[1], sys.argv[2]
-conf = zenoh.Config()
-conf.insert_json5("mode", '"peer"')
-conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
-conf.insert_json5("scouting/multicast/enabled", "false")
-with zenoh.open(conf) as s:
-    deadline = time.monotonic() + 50
-    while not list(s.liveliness().get(f"magnified/{run}/learner", timeout=1.0)):
-        assert time.monotonic() < deadline, "no learner"
-        time.sleep(0.2)
+with open_bare_peer(port) as s:
+    wait_for_learner(s, run, timeout=50)
     pub = s.declare_publisher(f"magnified/{run}/rollouts/junk", congestion_control=zenoh.CongestionControl.BLOCK,
                               reliability=zenoh.Reliability.RELIABLE)
     time.sleep(0.3)
