@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -112,15 +113,20 @@ def can_mount_tmpfs(tmp_path) -> bool:
         return False
 
 
-def run_child(kind: str, fault: str, run_dir, room: int) -> dict:
-    """Run the writer for `kind` under `fault` with `room` bytes left; its JSON report."""
+def run_child(kind: str, fault: str, tmp_path: Path, room: int) -> tuple[Path, dict]:
+    """Run the writer for `kind` under `fault` with `room` bytes left in a fresh tmp_path/run; (that
+    run directory, the child's JSON report). Skips the tmpfs fault where it cannot be mounted."""
+    if fault == "full" and not can_mount_tmpfs(tmp_path):
+        pytest.skip("no unprivileged tmpfs mount (user namespaces disabled)")
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
     cmd = [sys.executable, "-c", CHILD, kind, fault, str(run_dir), str(room)]
     if fault == "full":  # the mount lives as long as the child's namespace
         cmd = ["unshare", "-r", "-m", "sh", "-c", 'mount -t tmpfs -o size=2m tmpfs "$1" && shift && exec "$@"',
                "sh", str(run_dir), *cmd]
     done = subprocess.run(cmd, env=dict(env(), TINY=TINY), cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-3000:]
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    return run_dir, json.loads(done.stdout.strip().splitlines()[-1])
 
 
 FAULTS = [pytest.param("fsize", r"file too large", id="file_size_limit"),
@@ -129,11 +135,7 @@ FAULTS = [pytest.param("fsize", r"file too large", id="file_size_limit"),
 
 @pytest.mark.parametrize("fault, says", FAULTS)
 def test_checkpoint_on_a_full_disk(tmp_path, fault, says):
-    if fault == "full" and not can_mount_tmpfs(tmp_path):
-        pytest.skip("no unprivileged tmpfs mount (user namespaces disabled)")
-    run_dir = tmp_path / "run"
-    run_dir.mkdir()
-    report = run_child("checkpoint", fault, run_dir, room=64 * 1024)
+    run_dir, report = run_child("checkpoint", fault, tmp_path, room=64 * 1024)
     assert report["error"] is not None, "saving with no room must fail"
     assert str(run_dir / "checkpoints" / "step_0000002") in report["error"] and says in report["error"]
     assert report["entries"] == ["step_0000001"], "no half-written checkpoint directory is left"
@@ -143,11 +145,7 @@ def test_checkpoint_on_a_full_disk(tmp_path, fault, says):
 
 @pytest.mark.parametrize("fault, says", FAULTS)
 def test_archive_on_a_full_disk(tmp_path, fault, says):
-    if fault == "full" and not can_mount_tmpfs(tmp_path):
-        pytest.skip("no unprivileged tmpfs mount (user namespaces disabled)")
-    run_dir = tmp_path / "run"
-    run_dir.mkdir()
-    report = run_child("archive", fault, run_dir, room=30_000)
+    run_dir, report = run_child("archive", fault, tmp_path, room=30_000)
     assert report["error"] is not None, "writing with no room must fail"
     assert str(run_dir / "rollouts" / "rollouts-0001.mcap.part") in report["error"] and says in report["error"]
     assert report["files"] == ["rollouts-0000.mcap", "rollouts-0001.mcap.part", "rollouts-0002.mcap"]
