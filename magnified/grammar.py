@@ -192,14 +192,21 @@ class PlanGrammar:
                             digits=torch.zeros(batch, dtype=torch.int64, device=device), x=z.clone(),
                             prev=torch.zeros(batch, 2, dtype=torch.float32, device=device))
 
-    def _number_after(self, state: GrammarState, t: dict[str, torch.Tensor]):
-        """For every token: (coord, ends, magnitude, negative, digits) of the integer part it leaves (B, V)."""
-        s = state.s
-        starts, coord = t["starts"][s], t["coord"][s]  # (B, V)
-        val = torch.where(starts, t["app_val"][s], state.val[:, None] * t["app_pow"][s] + t["app_val"][s])
-        neg = torch.where(starts, t["neg"][s], state.neg[:, None])
-        digits = torch.where(starts, t["app_len"][s], state.digits[:, None] + t["app_len"][s])
-        return coord, t["ends"][s], val, neg, digits
+    def _number_after(self, state: GrammarState, t: dict[str, torch.Tensor], tokens: torch.Tensor | None = None):
+        """(coord, ends, magnitude, negative, digits) of the integer part each token leaves: for every
+        token of the vocabulary (B, V), or for each row's `tokens` (B,) only."""
+        if tokens is None:
+            at = (state.s,)  # table rows (B, V)
+            val, neg, digits = state.val[:, None], state.neg[:, None], state.digits[:, None]
+        else:
+            at = (state.s, tokens)  # table entries (B,)
+            val, neg, digits = state.val, state.neg, state.digits
+        starts = t["starts"][at]
+        app_val, app_len = t["app_val"][at], t["app_len"][at]
+        val = torch.where(starts, app_val, val * t["app_pow"][at] + app_val)
+        neg = torch.where(starts, t["neg"][at], neg)
+        digits = torch.where(starts, app_len, digits + app_len)
+        return t["coord"][at], t["ends"][at], val, neg, digits
 
     def _plausible(self, state: GrammarState, t: dict[str, torch.Tensor]) -> torch.Tensor:
         """(B, V) bool: the integer part each token leaves can still end within max_step_m of the
@@ -240,7 +247,7 @@ class PlanGrammar:
         outside = ~mask.gather(1, tokens[:, None]).squeeze(1)  # (B,)
         new_s = t["next"][s, tokens]
         new_s = torch.where(outside & (new_s != a.finished), torch.full_like(new_s, a.dead), new_s)
-        coord, ends, val, neg, digits = (v.gather(1, tokens[:, None]).squeeze(1) for v in self._number_after(state, t))
+        coord, ends, val, neg, digits = self._number_after(state, t, tokens)  # (B,) each
         touched = coord >= 0
         signed = torch.where(neg, -val, val)
         x = torch.where(touched & ends & (coord == 0), signed, state.x)
