@@ -141,7 +141,7 @@ class RLConfig:
     batch_size: int = _f(64, "rollouts per learner step")
     lr_peak: float = _f(1e-4, "peak learning rate")
     warmup_frac: float = _f(0.2, "share of steps with linear warm-up, then constant")
-    gamma: float = _f(1.0, "discount of the reward-to-go")
+    gamma: float = _f(0.8, "per-token discount of the reward-to-go (0.8: a waypoint's cost reaches its own tokens and the waypoint before)")
     alpha: float = _f(0.3, "KL weight: (1-alpha) pg + alpha KL")
     value_coef: float = _f(0.5, "value-loss coefficient c_v")
     value_lr: float = _f(1e-3, "learning rate of the value head, constant from the first step; 0 = the policy's")

@@ -43,7 +43,8 @@ RLFT_VARIANTS: dict[str, tuple[str, ...]] = {
     "alpha=0": ("rl.alpha=0.0",),
     "alpha=0.1": ("rl.alpha=0.1",),
     "alpha=0.5": ("rl.alpha=0.5",),
-    "sequence": ("reward.level=sequence",),
+    # Sequence level puts the summed cost on the last token; it needs gamma = 1 to reach the others.
+    "sequence": ("reward.level=sequence", "rl.gamma=1.0"),
 }
 DEFAULT_ALPHA = "0.3"  # configs/default.toml's rl.alpha: the DEFAULT_RLFT cell is the alpha sweep's 0.3
 W_O_SWEEP = ("w_o=0", "w_o=0.25", DEFAULT_RLFT, "w_o=0.75", "w_o=1")
