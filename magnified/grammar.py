@@ -15,6 +15,7 @@ that large would wreck training). A sampler with the same grammar never writes s
 """
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from typing import Any
 
@@ -160,7 +161,17 @@ class PlanGrammar:
                 if text:  # special tokens (None or "") never continue a plan
                     nxt[s, t], inc[s, t], enters_sep[s, t] = a.run(s, text)
                     coord[s, t], starts[s, t], neg[s, t], app_val[s, t], app_len[s, t], ends[s, t] = a.numeric(s, text)
-        numeric = {"coord": coord, "starts": starts, "neg": neg, "ends": ends, "app_val": app_val,
+        # The fraction a token writes after the ".", as the middle of what it can still become:
+        # ".2" (then one more digit) is 0.245, "." alone 0.495, ".25" itself; 0.5 where none is written yet.
+        frac = np.full((S, V), 0.5, dtype=np.float32)
+        step = 10.0 ** -decimals
+        for t, text in enumerate(token_texts):
+            if text and "." in text:
+                digits_after = "".join(itertools.takewhile(str.isdigit, text.split(".", 1)[1]))[:decimals]
+                k = len(digits_after)
+                lo = int(digits_after) / 10 ** k if k else 0.0
+                frac[:, t] = lo + (10.0 ** -k - step) / 2 if k < decimals else lo
+        numeric = {"frac": frac, "coord": coord, "starts": starts, "neg": neg, "ends": ends, "app_val": app_val,
                    "app_pow": (10.0 ** app_len).astype(np.float32), "app_len": app_len}
         allowed = nxt != a.dead
         allowed[a.dead] = allowed[a.finished] = True
@@ -224,6 +235,32 @@ class PlanGrammar:
             s_hi = torch.where(neg, -m_lo, m_hi)
             ok |= can & (s_lo <= hi) & (s_hi >= lo)
         return ok | (coord < 0)
+
+    def integer_values(self, state: GrammarState) -> torch.Tensor:
+        """(B, V) float: the signed number each token leads to, NaN where the token touches no
+        integer part. An integer part that may still grow is read with the fewest more digits that keep
+        it within max_step_m (+1 m) of the previous waypoint (without a step limit: within 999 m), as
+        the tokenizer writes numbers: "14" is 14 after the ego, 140-149 (their middle) after x = 140.
+        A fraction not written yet counts as 0.5, ".2" as 0.245: "14" is 14.5, "14" then ".25" 14.25."""
+        t = self._t(state.s.device)
+        coord, ends, val, neg, digits = self._number_after(state, t)
+        reach = (self.max_step_m if self.max_step_m > 0 else 999.0) + 1.0
+        prev = state.prev.gather(1, coord.clamp(min=0))  # (B, V)
+        lo_all = torch.full_like(val, float("inf"))
+        hi_all = torch.full_like(val, float("-inf"))
+        for extra in range(MAX_INT_DIGITS + 1):
+            scale = 10.0 ** extra
+            can = (digits + extra <= MAX_INT_DIGITS) & ((digits + extra) >= 1) & (~ends | (extra == 0))
+            m_lo, m_hi = val * scale, val * scale + scale - 1
+            s_lo = torch.maximum(torch.where(neg, -m_hi, m_lo), prev - reach)
+            s_hi = torch.minimum(torch.where(neg, -m_lo, m_hi), prev + reach)
+            ok = can & (s_lo <= s_hi) & torch.isinf(lo_all)  # the fewest digits more that fit
+            lo_all = torch.where(ok, s_lo, lo_all)
+            hi_all = torch.where(ok, s_hi, hi_all)
+        # the integer range's middle, plus the fraction: written (a "." token) or still to come (0.5)
+        frac = t["frac"][state.s]  # (B, V)
+        mid = (lo_all + hi_all) / 2 + torch.where(neg, -frac, frac)
+        return torch.where((coord >= 0) & torch.isfinite(mid), mid, torch.full_like(mid, float("nan")))
 
     def mask(self, state: GrammarState) -> torch.Tensor:
         """(B, V) bool: the tokens that keep each row in the language."""

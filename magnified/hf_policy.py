@@ -192,7 +192,8 @@ class HFPolicy(Policy):
     @torch.no_grad()
     def sample(self, images: torch.Tensor, prompt_ids: torch.Tensor, prompt_mask: torch.Tensor,
                max_new_tokens: int, temperature: float = 1.0, greedy: bool = False,
-               generator: torch.Generator | None = None, use_cache: bool = True) -> SampleOutput:
+               generator: torch.Generator | None = None, use_cache: bool = True,
+               median: bool = False) -> SampleOutput:
         pre = self.encode(images, prompt_ids, prompt_mask)
         B = prompt_ids.shape[0]
         ids, attn, types = pre.input_ids, pre.attention_mask, pre.token_type_ids

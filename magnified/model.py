@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from magnified.grammar import PlanGrammar
-from magnified.policy import ForwardOutput, Policy, SampleOutput, finish_sample, pick_token
+from magnified.policy import ForwardOutput, Policy, SampleOutput, finish_sample, median_token, pick_token
 
 
 @dataclass(frozen=True)
@@ -279,8 +279,12 @@ class BuiltinPolicy(Policy):
     @torch.no_grad()
     def sample(self, images: torch.Tensor, prompt_ids: torch.Tensor, prompt_mask: torch.Tensor,
                max_new_tokens: int, temperature: float = 1.0, greedy: bool = False,
-               generator: torch.Generator | None = None, use_cache: bool = True) -> SampleOutput:
+               generator: torch.Generator | None = None, use_cache: bool = True,
+               median: bool = False) -> SampleOutput:
+        """Decode plans: sampled at `temperature`, or greedy; with `median` (greedy, with the grammar),
+        integer parts are picked by their weighted median instead of their mode (median_token)."""
         s = self.shape
+        median = median and greedy and self.grammar is not None
         if not 1 <= max_new_tokens <= s.max_output_tokens:
             raise ValueError(f"max_new_tokens must be in [1, {s.max_output_tokens}], got {max_new_tokens}")
         memory = self.encode(images, prompt_ids, prompt_mask)  # once per batch
@@ -302,7 +306,12 @@ class BuiltinPolicy(Policy):
             logits = self.lm_head(h[:, -1])  # (B, V)
             if state is not None:
                 logits, allowed = self.grammar.constrain(logits, state)
-            token, logprob = pick_token(logits, temperature, greedy, generator)  # (B,), (B,)
+            if median:
+                logp = torch.log_softmax(logits.float(), dim=-1)  # (B, V)
+                token = median_token(logp, self.grammar.integer_values(state))
+                logprob = logp.gather(-1, token[:, None]).squeeze(-1)
+            else:
+                token, logprob = pick_token(logits, temperature, greedy, generator)  # (B,), (B,)
             token = token.masked_fill(done, s.pad_id)
             if state is not None:
                 state = self.grammar.advance(state, token, allowed)

@@ -80,7 +80,7 @@ class ModelPlanner:
             torch.from_numpy(batch["prompt_ids"]).to(dev),
             torch.from_numpy(batch["prompt_mask"]).to(dev),
             max_new_tokens=cfg.model.max_output_tokens, temperature=temperature, greedy=greedy,
-            generator=generator,
+            generator=generator, median=greedy and cfg.eval.median,
         )
         tokens, logprobs, mask = (out.tokens.cpu().numpy(), out.logprobs.float().cpu().numpy(),
                                   out.mask.cpu().numpy())

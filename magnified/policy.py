@@ -80,7 +80,8 @@ class Policy(nn.Module, abc.ABC):
     @abc.abstractmethod
     def sample(self, images: torch.Tensor, prompt_ids: torch.Tensor, prompt_mask: torch.Tensor,
                max_new_tokens: int, temperature: float = 1.0, greedy: bool = False,
-               generator: torch.Generator | None = None, use_cache: bool = True) -> SampleOutput:
+               generator: torch.Generator | None = None, use_cache: bool = True,
+               median: bool = False) -> SampleOutput:
         """Batched decoding until every row has written EOS or max_new_tokens are reached."""
 
     @abc.abstractmethod
@@ -128,6 +129,28 @@ def pick_token(logits: torch.Tensor, temperature: float, greedy: bool,
     else:
         token = torch.multinomial(logp.exp(), 1, generator=generator).squeeze(-1)  # (B,)
     return token, logp.gather(-1, token.unsqueeze(-1)).squeeze(-1)
+
+
+def median_token(logp: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    """Median decoding of numbers: logp (B, V) log-probs, values (B, V) the signed integer part each
+    token leads to (NaN: none; PlanGrammar.integer_values) -> token (B,) int64.
+
+    Where at least half the mass is on tokens with a value, the token is the most likely one among
+    those of the weighted-median value; elsewhere the argmax. The argmax of a spread distribution over
+    integer parts is its most peaked value (a stop, say), which drifts a plan away from the bulk of
+    what the model would sample; the median stays in it.
+    """
+    p = logp.exp()  # (B, V)
+    valued = ~torch.isnan(values) & (p > 0)
+    mass = (p * valued).sum(-1)  # (B,)
+    key = torch.where(valued, values, torch.full_like(values, float("inf")))
+    order = key.argsort(dim=-1)  # (B, V) ascending value, unvalued last
+    cum = torch.cumsum((p * valued).gather(-1, order), dim=-1)  # (B, V)
+    first = (cum < 0.5 * mass[:, None]).sum(-1).clamp(max=values.shape[-1] - 1)  # (B,)
+    median = key.gather(-1, order.gather(-1, first[:, None]))  # (B, 1)
+    at_median = valued & (key == median)
+    token = torch.where(at_median, logp, torch.full_like(logp, float("-inf"))).argmax(-1)
+    return torch.where(mass >= 0.5, token, logp.argmax(-1))
 
 
 def finish_sample(tokens: list[torch.Tensor], logprobs: list[torch.Tensor], eos_id: int,

@@ -123,3 +123,49 @@ def test_without_a_step_limit_the_grammar_allows_any_jump(tok):
     ids = tok.encode("9.50, 0.00 and 149.01, 0.00 and 15.09, 0.00").ids
     logits = g.constrain_sequence(torch.zeros(1, len(ids), tok.vocab_size), torch.tensor([ids]))
     assert bool((logits[0, torch.arange(len(ids)), torch.tensor(ids)] == 0).all())
+
+
+def test_integer_values_read_each_token_as_the_number_it_leads_to(tok):
+    g = PlanGrammar.from_tokenizer(tok, num_waypoints=3, max_step_m=30.0)
+    state = g.initial(1, torch.device("cpu"))
+    values = g.integer_values(state)[0]
+    one = lambda text: float(values[tok.encode(text).ids[0]])  # noqa: E731
+    assert one("14") == pytest.approx(14.5)  # 14.xx; 140-149 is out of reach of the ego
+    assert one("1") == pytest.approx(1.5)  # read as 1.xx, the fewest digits (1x would be 2)
+    assert one("-3") == pytest.approx(-3.5)
+    assert bool(torch.isnan(values[tok.encode(" and ").ids[0]]))  # writes no number
+    state = g.advance(state, torch.tensor(tok.encode("14").ids))
+    values = g.integer_values(state)[0]
+    assert float(values[tok.encode(".25").ids[0]]) == pytest.approx(14.25)
+    assert float(values[tok.encode(".2").ids[0]]) == pytest.approx(14.245)
+    g = PlanGrammar.from_tokenizer(tok, num_waypoints=7, max_step_m=30.0)
+    state = g.initial(1, torch.device("cpu"))
+    for i in tok.encode("25.00, 0.00 and 50.00, 0.00 and 75.00, 0.00 and 100.00, 0.00 and 125.00, 0.00 and ").ids:
+        state = g.advance(state, torch.tensor([i]))
+    values = g.integer_values(state)[0]  # the next x is within 31 m of 125
+    assert float(values[tok.encode("14").ids[0]]) == pytest.approx(145.0)  # 140-149: 144.5, plus 0.5
+    assert float(values[tok.encode("9").ids[0]]) == pytest.approx(97.0)  # 94-99
+
+
+def test_median_token_takes_the_weighted_median_not_the_mode():
+    from magnified.policy import median_token
+
+    nan = float("nan")
+    values = torch.tensor([[nan, 10.0, 11.0, 12.0, 13.0, 14.0]] * 3)
+    probs = torch.tensor([
+        [0.0, 0.40, 0.05, 0.15, 0.20, 0.20],  # mode 10, median 12
+        [0.0, 0.10, 0.40, 0.40, 0.05, 0.05],  # the median value 11 (cumulative 0.5 reached at 11)
+        [0.6, 0.10, 0.10, 0.10, 0.05, 0.05],  # most mass writes no number: the argmax
+    ])
+    token = median_token(torch.log(probs), values)
+    assert token.tolist() == [3, 2, 0]
+
+
+def test_median_decoding_writes_parseable_plans_and_differs_from_greedy(tok):
+    pol, tok, cfg = policy(4, constrained=True)
+    images, prompt, mask = inputs(cfg, 32)
+    kw = dict(max_new_tokens=cfg.model.max_output_tokens, greedy=True)
+    med = pol.sample(images, prompt, mask, median=True, **kw)
+    arg = pol.sample(images, prompt, mask, **kw)
+    assert statuses(med, tok, 4) == ["ok"] * 32
+    assert not torch.equal(med.tokens, arg.tokens)

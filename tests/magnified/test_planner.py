@@ -25,7 +25,7 @@ class ScriptedPolicy:
     def __init__(self, tokenizer, text: str):
         self.ids = list(tokenizer.encode(text).ids) + [tokenizer.eos_id]
 
-    def sample(self, images, prompt_ids, prompt_mask, *, max_new_tokens, temperature, greedy, generator=None):
+    def sample(self, images, prompt_ids, prompt_mask, *, max_new_tokens, temperature, greedy, generator=None, median=False):
         b, n = images.shape[0], len(self.ids)
         return SimpleNamespace(tokens=torch.tensor([self.ids] * b), logprobs=torch.full((b, n), -0.5),
                                mask=torch.ones(b, n, dtype=torch.bool))
