@@ -219,22 +219,29 @@ class PlanGrammar:
         digits = torch.where(starts, app_len, digits + app_len)
         return t["coord"][at], t["ends"][at], val, neg, digits
 
-    def _plausible(self, state: GrammarState, t: dict[str, torch.Tensor]) -> torch.Tensor:
-        """(B, V) bool: the integer part each token leaves can still end within max_step_m of the
-        previous waypoint's (per coordinate, with 1 m for the fractions)."""
+    def _reachable(self, state: GrammarState, t: dict[str, torch.Tensor], reach: float):
+        """Where the integer part each token leaves can end within `reach` of the previous waypoint's
+        (per coordinate), with the fewest more digits that allow it: (coord (B, V), found (B, V) bool,
+        lo, hi (B, V) the signed integers it can then become, neg (B, V))."""
         coord, ends, val, neg, digits = self._number_after(state, t)
         prev = state.prev.gather(1, coord.clamp(min=0))  # (B, V)
-        reach = self.max_step_m + 1.0
-        lo, hi = prev - reach, prev + reach  # the signed integer part must fall in [lo, hi]
-        ok = torch.zeros_like(ends)
+        lo = torch.full_like(val, float("inf"))
+        hi = torch.full_like(val, float("-inf"))
         for extra in range(MAX_INT_DIGITS + 1):  # the number ends after `extra` more digits
             scale = 10.0 ** extra
             can = (digits + extra <= MAX_INT_DIGITS) & ((digits + extra) >= 1) & (~ends | (extra == 0))
             m_lo, m_hi = val * scale, val * scale + scale - 1  # magnitudes reachable
-            s_lo = torch.where(neg, -m_hi, m_lo)
-            s_hi = torch.where(neg, -m_lo, m_hi)
-            ok |= can & (s_lo <= hi) & (s_hi >= lo)
-        return ok | (coord < 0)
+            s_lo = torch.maximum(torch.where(neg, -m_hi, m_lo), prev - reach)
+            s_hi = torch.minimum(torch.where(neg, -m_lo, m_hi), prev + reach)
+            first = can & (s_lo <= s_hi) & torch.isinf(lo)
+            lo, hi = torch.where(first, s_lo, lo), torch.where(first, s_hi, hi)
+        return coord, torch.isfinite(lo), lo, hi, neg
+
+    def _plausible(self, state: GrammarState, t: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(B, V) bool: the integer part each token leaves can still end within max_step_m of the
+        previous waypoint's (per coordinate, with 1 m for the fractions)."""
+        coord, found, _, _, _ = self._reachable(state, t, self.max_step_m + 1.0)
+        return found | (coord < 0)
 
     def integer_values(self, state: GrammarState) -> torch.Tensor:
         """(B, V) float: the signed number each token leads to, NaN where the token touches no
@@ -243,24 +250,11 @@ class PlanGrammar:
         the tokenizer writes numbers: "14" is 14 after the ego, 140-149 (their middle) after x = 140.
         A fraction not written yet counts as 0.5, ".2" as 0.245: "14" is 14.5, "14" then ".25" 14.25."""
         t = self._t(state.s.device)
-        coord, ends, val, neg, digits = self._number_after(state, t)
         reach = (self.max_step_m if self.max_step_m > 0 else 999.0) + 1.0
-        prev = state.prev.gather(1, coord.clamp(min=0))  # (B, V)
-        lo_all = torch.full_like(val, float("inf"))
-        hi_all = torch.full_like(val, float("-inf"))
-        for extra in range(MAX_INT_DIGITS + 1):
-            scale = 10.0 ** extra
-            can = (digits + extra <= MAX_INT_DIGITS) & ((digits + extra) >= 1) & (~ends | (extra == 0))
-            m_lo, m_hi = val * scale, val * scale + scale - 1
-            s_lo = torch.maximum(torch.where(neg, -m_hi, m_lo), prev - reach)
-            s_hi = torch.minimum(torch.where(neg, -m_lo, m_hi), prev + reach)
-            ok = can & (s_lo <= s_hi) & torch.isinf(lo_all)  # the fewest digits more that fit
-            lo_all = torch.where(ok, s_lo, lo_all)
-            hi_all = torch.where(ok, s_hi, hi_all)
-        # the integer range's middle, plus the fraction: written (a "." token) or still to come (0.5)
-        frac = t["frac"][state.s]  # (B, V)
-        mid = (lo_all + hi_all) / 2 + torch.where(neg, -frac, frac)
-        return torch.where((coord >= 0) & torch.isfinite(mid), mid, torch.full_like(mid, float("nan")))
+        coord, found, lo, hi, neg = self._reachable(state, t, reach)
+        frac = t["frac"][state.s]  # (B, V) the fraction written by a "." token, or 0.5 still to come
+        mid = (lo + hi) / 2 + torch.where(neg, -frac, frac)
+        return torch.where((coord >= 0) & found, mid, torch.full_like(mid, float("nan")))
 
     def mask(self, state: GrammarState) -> torch.Tensor:
         """(B, V) bool: the tokens that keep each row in the language."""
