@@ -282,7 +282,7 @@ class BuiltinPolicy(Policy):
                generator: torch.Generator | None = None, use_cache: bool = True,
                median: bool = False) -> SampleOutput:
         """Decode plans: sampled at `temperature`, or greedy; with `median` (greedy, with the grammar),
-        integer parts are picked by their weighted median instead of their mode (median_token)."""
+        each number is picked by the weighted median of its values instead of its mode (median_token)."""
         s = self.shape
         median = median and greedy and self.grammar is not None
         if not 1 <= max_new_tokens <= s.max_output_tokens:

@@ -82,7 +82,8 @@ class Policy(nn.Module, abc.ABC):
                max_new_tokens: int, temperature: float = 1.0, greedy: bool = False,
                generator: torch.Generator | None = None, use_cache: bool = True,
                median: bool = False) -> SampleOutput:
-        """Batched decoding until every row has written EOS or max_new_tokens are reached."""
+        """Batched decoding until every row has written EOS or max_new_tokens are reached; `median`
+        (with greedy) asks for median decoding of numbers where the backend supports it."""
 
     @abc.abstractmethod
     def forward(self, images: torch.Tensor, prompt_ids: torch.Tensor, prompt_mask: torch.Tensor,
@@ -132,13 +133,13 @@ def pick_token(logits: torch.Tensor, temperature: float, greedy: bool,
 
 
 def median_token(logp: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
-    """Median decoding of numbers: logp (B, V) log-probs, values (B, V) the signed integer part each
-    token leads to (NaN: none; PlanGrammar.integer_values) -> token (B,) int64.
+    """Median decoding of numbers: logp (B, V) log-probs, values (B, V) the signed number each token
+    leads to (NaN: none; PlanGrammar.integer_values) -> token (B,) int64.
 
     Where at least half the mass is on tokens with a value, the token is the most likely one among
-    those of the weighted-median value; elsewhere the argmax. The argmax of a spread distribution over
-    integer parts is its most peaked value (a stop, say), which drifts a plan away from the bulk of
-    what the model would sample; the median stays in it.
+    those of the weighted-median value; elsewhere the argmax. The argmax of an integer part split
+    between two values, then of a fraction spread thin over 100 tokens, drifts a plan away from the
+    bulk of what the model would sample (greedy plans crawl); the median stays in it.
     """
     p = logp.exp()  # (B, V)
     valued = ~torch.isnan(values) & (p > 0)
