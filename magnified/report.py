@@ -16,6 +16,15 @@ def load_metrics(eval_dir: str | Path) -> dict:
     return json.loads((Path(eval_dir) / "metrics.json").read_text())
 
 
+def decoding(metrics: dict) -> str:
+    """How the evaluated plans were decoded, from a metrics.json's config."""
+    cfg = metrics.get("config", {})
+    e = cfg.get("eval", {})
+    if not e.get("greedy", True):
+        return f"sampled at temperature {cfg.get('rl', {}).get('temperature', 1.0)}"
+    return "median decoding" if e.get("median", False) else "greedy (argmax) decoding"
+
+
 def fmt(v, spread=None) -> str:
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "—"
@@ -101,8 +110,9 @@ def demo_report(demo_dir: Path, elapsed_s: float | None) -> Path:
     planning_plot(rows, demo_dir / "planning.png")
     divergence_plot(rows, demo_dir / "compounding.png")
     n = next(iter(rows.values()))["num_scenes"] if rows else 0
+    how = f", {decoding(rows['SFT'])}" if "SFT" in rows else ""
     out = [f"# MAGNIFIED demo report", "",
-           f"Embedded default: synthetic WOMD-format scenes, built-in vision-language planner, {n} eval scenes.",
+           f"Embedded default: synthetic WOMD-format scenes, built-in vision-language planner{how}, {n} eval scenes.",
            ""]
     if elapsed_s is not None:
         out += [f"Total time: {elapsed_s / 60:.1f} min (`bash scripts/demo.sh`, 2 CPU cores).", ""]

@@ -6,7 +6,7 @@ import json
 import math
 from pathlib import Path
 
-from magnified.report import IMITATION_COLUMNS, PLANNING_COLUMNS
+from magnified.report import IMITATION_COLUMNS, PLANNING_COLUMNS, decoding
 from magnified.reproduce import (ABLATION_COLUMNS, ALPHA_SWEEP, DEFAULT_ALPHA, DEFAULT_RLFT, LEVEL_SWEEP,
                                  RLFT_VARIANTS, SFT_LABELS, SFT_VARIANTS, W_O_SWEEP, eval_dir)
 
@@ -43,6 +43,7 @@ def collect(root: Path, seeds: list[int]) -> dict:
                 out[loop][name] = {k: [m[key].get(k) for m in ms] for k in ms[0][key]}
                 out[loop][name]["num_scenes"] = [m["num_scenes"] for m in ms]
                 out[loop][name]["seed"] = [s for s, _ in found]
+                out[loop][name]["decoding"] = " / ".join(sorted({decoding(m) for m in ms}))  # a str: not per seed
     return out
 
 
@@ -161,9 +162,11 @@ def write_report(root: Path, seeds: list[int]) -> Path:
     opened, closed = data["open"], data["closed"]
     n = next((r["num_scenes"][0] for r in opened.values()), 0)
     times = run_times(root)
+    how = sorted({r["decoding"] for name, r in opened.items() if name != "constant_velocity"})
     out = ["# MAGNIFIED: the paper's experiments at the embedded scale", "",
            f"`python -m magnified.reproduce`, seeds {', '.join(map(str, seeds))}; every number is the mean ± "
-           f"standard deviation over seeds, on {n} eval scenes. Open loop executes the t=0 plan; closed loop "
+           f"standard deviation over seeds, on {n} eval scenes, {' / '.join(how) or 'no model evaluated yet'}. "
+           "Open loop executes the t=0 plan; closed loop "
            "re-plans every 0.5 s. Total compute: "
            f"{sum(times.values()) / 60:.0f} min over {len(times)} steps.", ""]
     imitation_labels = {"constant_velocity": "constant velocity", **SFT_LABELS, f"rlft_{DEFAULT_RLFT}": rlft_label(DEFAULT_RLFT)}
