@@ -163,14 +163,14 @@ class PlanGrammar:
                     coord[s, t], starts[s, t], neg[s, t], app_val[s, t], app_len[s, t], ends[s, t] = a.numeric(s, text)
         # The fraction a token writes after the ".", as the middle of what it can still become:
         # ".2" (then one more digit) is 0.245, "." alone 0.495, ".25" itself; 0.5 where none is written yet.
-        frac = np.full((S, V), 0.5, dtype=np.float32)
+        frac = np.full(V, 0.5, dtype=np.float32)
         step = 10.0 ** -decimals
         for t, text in enumerate(token_texts):
             if text and "." in text:
                 digits_after = "".join(itertools.takewhile(str.isdigit, text.split(".", 1)[1]))[:decimals]
                 k = len(digits_after)
                 lo = int(digits_after) / 10 ** k if k else 0.0
-                frac[:, t] = lo + (10.0 ** -k - step) / 2 if k < decimals else lo
+                frac[t] = lo + (10.0 ** -k - step) / 2 if k < decimals else lo
         numeric = {"frac": frac, "coord": coord, "starts": starts, "neg": neg, "ends": ends, "app_val": app_val,
                    "app_pow": (10.0 ** app_len).astype(np.float32), "app_len": app_len}
         allowed = nxt != a.dead
@@ -252,7 +252,7 @@ class PlanGrammar:
         t = self._t(state.s.device)
         reach = (self.max_step_m if self.max_step_m > 0 else 999.0) + 1.0
         coord, found, lo, hi, neg = self._reachable(state, t, reach)
-        frac = t["frac"][state.s]  # (B, V) the fraction written by a "." token, or 0.5 still to come
+        frac = t["frac"][None, :]  # (1, V) the fraction written by a "." token, or 0.5 still to come
         mid = (lo + hi) / 2 + torch.where(neg, -frac, frac)
         return torch.where((coord >= 0) & found, mid, torch.full_like(mid, float("nan")))
 
