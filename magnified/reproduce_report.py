@@ -89,26 +89,33 @@ def claim_verdict(sft: dict, rlft: dict) -> tuple[dict, bool]:
     return r, holds
 
 
+def on_seeds(row: dict, seeds: list[int]) -> dict:
+    """A collected row cut down to the given seeds (each must be in row["seed"])."""
+    return {k: [v[row["seed"].index(s)] for s in seeds] if isinstance(v, list) else v for k, v in row.items()}
+
+
 def claim_lines(data: dict) -> list[str]:
-    """The paper's claim, RLFT (w_o=0.5) against SFT, on the means over seeds and on each seed alone."""
+    """The paper's claim, RLFT (w_o=0.5) against SFT, on the seeds both have: their mean, and each alone."""
     lines = []
     for loop in ("open", "closed"):
         rows = data[loop]
         sft, rlft = rows.get("sft"), rows.get(f"rlft_{DEFAULT_RLFT}")
         if sft is None or rlft is None:
             continue
-        r, holds = claim_verdict(sft, rlft)
+        shared = [s for s in rlft["seed"] if s in sft["seed"]]
+        if not shared:
+            continue
+        r, holds = claim_verdict(on_seeds(sft, shared), on_seeds(rlft, shared))
         if None in r.values():
             continue
         per_seed = []
-        for seed in [s for s in rlft["seed"] if s in sft["seed"]]:
-            one = [{k: [v[row["seed"].index(seed)]] for k, v in row.items() if isinstance(v, list)}
-                   for row in (sft, rlft)]
-            rs, ok = claim_verdict(*one)
+        for seed in shared:
+            rs, ok = claim_verdict(on_seeds(sft, [seed]), on_seeds(rlft, [seed]))
             if None not in rs.values():
                 per_seed.append(f"seed {seed}: {100 * rs['overlap_rate']:+.1f}% / {100 * rs['offroad_rate']:+.1f}% / "
                                 f"{100 * rs['ade_8s']:+.1f}% ({'holds' if ok else 'does not hold'})")
-        lines.append(f"- {loop} loop, mean over seeds: overlap rate {100 * r['overlap_rate']:+.1f}%, off-road rate "
+        over = "mean over seeds" if len(shared) > 1 else f"seed {shared[0]} only (the others are not finished)"
+        lines.append(f"- {loop} loop, {over}: overlap rate {100 * r['overlap_rate']:+.1f}%, off-road rate "
                      f"{100 * r['offroad_rate']:+.1f}%, ADE@8s {100 * r['ade_8s']:+.1f}% → the claim "
                      f"{'holds' if holds else 'does NOT hold'}"
                      + (f"; per seed (overlap / off-road / ADE): {'; '.join(per_seed)}" if len(per_seed) > 1 else ""))

@@ -133,3 +133,12 @@ def test_the_default_cell_is_the_configs_alpha():
 
     assert float(reproduce.DEFAULT_ALPHA) == load_config().rl.alpha
     assert load_config().reward.w_o == 0.5 and load_config().reward.level == "token"
+
+
+def test_the_claim_compares_only_the_seeds_both_rows_have():
+    sft = {"seed": [0, 1], "overlap_rate": [0.10, 0.02], "offroad_rate": [0.10, 0.05], "ade_8s": [2.0, 1.0]}
+    rlft = {"seed": [0], "overlap_rate": [0.09], "offroad_rate": [0.09], "ade_8s": [2.1]}
+    data = {"open": {"sft": sft, f"rlft_{reproduce.DEFAULT_RLFT}": rlft}, "closed": {}}
+    (line,) = reproduce_report.claim_lines(data)
+    # against seed 0's SFT alone: -10 % / -10 % / +5 %; against the 2-seed mean it would be +50 % overlap
+    assert "seed 0 only" in line and "overlap rate -10.0%" in line and "the claim holds" in line
