@@ -199,7 +199,7 @@ class EvalConfig:
     workers: int = _f(1, "simulation worker processes")
     seed: int = _f(0, "evaluation seed")
     greedy: bool = _f(True, "decode greedily (false: sample at rl.temperature)")
-    median: bool = _f(True, "greedy decoding picks each integer part's weighted median, not its mode (built-in backend, with the grammar)")
+    median: bool = _f(True, "greedy decoding picks each number at the weighted median of its values, not at its mode (built-in backend, with the grammar)")
 
 
 @dataclass(frozen=True)

@@ -237,11 +237,17 @@ class PlanGrammar:
             lo, hi = torch.where(first, s_lo, lo), torch.where(first, s_hi, hi)
         return coord, torch.isfinite(lo), lo, hi, neg
 
-    def _plausible(self, state: GrammarState, t: dict[str, torch.Tensor]) -> torch.Tensor:
-        """(B, V) bool: the integer part each token leaves can still end within max_step_m of the
-        previous waypoint's (per coordinate, with 1 m for the fractions)."""
-        coord, found, _, _, _ = self._reachable(state, t, self.max_step_m + 1.0)
-        return found | (coord < 0)
+    def _values(self, state: GrammarState, t: dict[str, torch.Tensor], reached) -> torch.Tensor:
+        """integer_values from _reachable's output."""
+        coord, found, lo, hi, neg = reached
+        frac = t["frac"][None, :]  # (1, V) the fraction written by a "." token, or 0.5 still to come
+        mid = (lo + hi) / 2 + torch.where(neg, -frac, frac)
+        return torch.where((coord >= 0) & found, mid, torch.full_like(mid, float("nan")))
+
+    @property
+    def _value_reach(self) -> float:
+        """How far from the previous waypoint a number is read (the step limit, or 999 m without one)."""
+        return (self.max_step_m if self.max_step_m > 0 else 999.0) + 1.0
 
     def integer_values(self, state: GrammarState) -> torch.Tensor:
         """(B, V) float: the signed number each token leads to, NaN where the token touches no
@@ -250,20 +256,18 @@ class PlanGrammar:
         the tokenizer writes numbers: "14" is 14 after the ego, 140-149 (their middle) after x = 140.
         A fraction not written yet counts as 0.5, ".2" as 0.245: "14" is 14.5, "14" then ".25" 14.25."""
         t = self._t(state.s.device)
-        reach = (self.max_step_m if self.max_step_m > 0 else 999.0) + 1.0
-        coord, found, lo, hi, neg = self._reachable(state, t, reach)
-        frac = t["frac"][None, :]  # (1, V) the fraction written by a "." token, or 0.5 still to come
-        mid = (lo + hi) / 2 + torch.where(neg, -frac, frac)
-        return torch.where((coord >= 0) & found, mid, torch.full_like(mid, float("nan")))
+        return self._values(state, t, self._reachable(state, t, self._value_reach))
 
-    def mask(self, state: GrammarState) -> torch.Tensor:
-        """(B, V) bool: the tokens that keep each row in the language."""
+    def mask(self, state: GrammarState, reached=None) -> torch.Tensor:
+        """(B, V) bool: the tokens that keep each row in the language. `reached`: _reachable at
+        max_step_m + 1, when the caller has it already."""
         s, seps = state.s, state.seps
         t, a = self._t(s.device), self.automaton
         last = seps >= self.num_waypoints - 1  # (B,) no separator may follow
         allowed = t["allowed"][s] & ~(t["enters_sep"][s] & last[:, None])  # (B, V)
         if self.max_step_m > 0:
-            near = allowed & self._plausible(state, t)
+            coord, found, _, _, _ = self._reachable(state, t, self.max_step_m + 1.0) if reached is None else reached
+            near = allowed & (found | (coord < 0))  # the integer part can still end within the step limit
             allowed = torch.where(near.any(dim=1, keepdim=True), near, allowed)  # never an empty row
         free = (s == a.dead) | (s == a.finished)
         allowed[:, self.eos_id] = free | ((s == a.waypoint_done) & last)
@@ -292,6 +296,14 @@ class PlanGrammar:
         """logits (B, V) of one decoding step -> (masked logits, the mask (B, V) bool for advance)."""
         mask = self.mask(state)
         return logits.masked_fill(~mask, MASKED_LOGIT), mask
+
+    def constrain_with_values(self, logits: torch.Tensor, state: GrammarState
+                              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """constrain, plus integer_values (B, V) for median decoding, from one pass over the numbers."""
+        t = self._t(state.s.device)
+        reached = self._reachable(state, t, self._value_reach)
+        mask = self.mask(state, reached if self.max_step_m > 0 else None)  # the same reach when limited
+        return logits.masked_fill(~mask, MASKED_LOGIT), mask, self._values(state, t, reached)
 
     def constrain_sequence(self, logits: torch.Tensor, target_ids: torch.Tensor) -> torch.Tensor:
         """Teacher-forced logits (B, L, V), position j predicting target_ids[:, j] -> masked logits."""

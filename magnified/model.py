@@ -304,13 +304,14 @@ class BuiltinPolicy(Policy):
             else:
                 h = self._decode(dec_in, memory)  # (B, t+1, D): full recompute, encoder memory reused
             logits = self.lm_head(h[:, -1])  # (B, V)
-            if state is not None:
-                logits, allowed = self.grammar.constrain(logits, state)
             if median:
+                logits, allowed, values = self.grammar.constrain_with_values(logits, state)
                 logp = torch.log_softmax(logits.float(), dim=-1)  # (B, V)
-                token = median_token(logp, self.grammar.integer_values(state))
+                token = median_token(logp, values)
                 logprob = logp.gather(-1, token[:, None]).squeeze(-1)
             else:
+                if state is not None:
+                    logits, allowed = self.grammar.constrain(logits, state)
                 token, logprob = pick_token(logits, temperature, greedy, generator)  # (B,), (B,)
             token = token.masked_fill(done, s.pad_id)
             if state is not None:
