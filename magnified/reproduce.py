@@ -42,13 +42,13 @@ RLFT_VARIANTS: dict[str, tuple[str, ...]] = {
     "w_o=1": ("reward.w_o=1.0",),
     "alpha=0": ("rl.alpha=0.0",),
     "alpha=0.1": ("rl.alpha=0.1",),
-    "alpha=0.5": ("rl.alpha=0.5",),
-    # Sequence level puts the summed cost on the last token; it needs gamma = 1 to reach the others.
+    "alpha=0.3": ("rl.alpha=0.3",),
+    # Sequence level puts the summed cost on the last token; it needs gamma = 1 (the default) to reach the others.
     "sequence": ("reward.level=sequence", "rl.gamma=1.0"),
 }
-DEFAULT_ALPHA = "0.3"  # configs/default.toml's rl.alpha: the DEFAULT_RLFT cell is the alpha sweep's 0.3
+DEFAULT_ALPHA = "0.5"  # configs/default.toml's rl.alpha: the DEFAULT_RLFT cell is the alpha sweep's 0.5
 W_O_SWEEP = ("w_o=0", "w_o=0.25", DEFAULT_RLFT, "w_o=0.75", "w_o=1")
-ALPHA_SWEEP = ("alpha=0", "alpha=0.1", DEFAULT_RLFT, "alpha=0.5")
+ALPHA_SWEEP = ("alpha=0", "alpha=0.1", "alpha=0.3", DEFAULT_RLFT)
 LEVEL_SWEEP = (DEFAULT_RLFT, "sequence")
 ABLATION_COLUMNS = (("ade_8s", "ADE@8s [m]"), ("overlap_rate", "Overlap Rate"), ("offroad_rate", "Off-Road Rate"),
                     ("route_progress", "Route Progress"), ("parse_failure_rate", "Parse failures"))
