@@ -137,7 +137,7 @@ class RewardConfig:
 
 @dataclass(frozen=True)
 class RLConfig:
-    steps: int = _f(50, "learner steps")
+    steps: int = _f(40, "learner steps")
     batch_size: int = _f(64, "rollouts per learner step")
     lr_peak: float = _f(8e-5, "peak learning rate")
     warmup_frac: float = _f(0.2, "share of steps with linear warm-up, then constant")
@@ -151,7 +151,7 @@ class RLConfig:
     grad_clip: float = _f(1.0, "gradient-norm clip")
     max_policy_lag: int = _f(4, "drop rollouts more than this many versions old")
     sync_every: int = _f(1, "publish weights every N steps")
-    ckpt_every: int = _f(50, "steps between checkpoints")
+    ckpt_every: int = _f(40, "steps between checkpoints")
     queue_size: int = _f(256, "bounded intake queue [rollouts]")
     min_actors: int = _f(1, "live actors the learner waits for before its first step")
     seed: int = _f(0, "learner seed")
@@ -191,7 +191,7 @@ class ActorConfig:
 
 @dataclass(frozen=True)
 class EvalConfig:
-    replan_every: int = _f(5, "closed-loop re-planning period K [steps at 10 Hz]")
+    replan_every: int = _f(10, "closed-loop re-planning period K [steps at 10 Hz]")
     agents: str = _f("log", "other agents: log | idm")
     dynamics: str = _f("waypoint", "ego dynamics: waypoint | bicycle")
     num_scenes: int = _f(500, "eval scenes (0 = all)")

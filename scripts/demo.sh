@@ -50,7 +50,7 @@ for policy in constant_velocity sft rlft; do
   # two single-threaded simulation workers fill the 2 cores (constant velocity needs no model)
   workers=2; [ "$policy" = constant_velocity ] && workers=1
   OMP_NUM_THREADS=1 python -m sim.closed_loop_eval --policy "$spec" --scenes 'data/synthetic/eval/*' \
-    --out "$DEMO/eval/$policy" --replan-every 5 --video 1 --workers "$workers" "$@" | tail -n 4
+    --out "$DEMO/eval/$policy" --replan-every 10 --video 1 --workers "$workers" "$@" | tail -n 4
 done
 
 say "5/5 report"
