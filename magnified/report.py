@@ -25,6 +25,14 @@ def decoding(metrics: dict) -> str:
     return "median decoding" if e.get("median", False) else "greedy (argmax) decoding"
 
 
+def replan_period(metrics: dict) -> str:
+    """The closed loop's re-plan period, from a metrics.json's config: e.g. "1 s" for K = 10 at 10 Hz."""
+    cfg = metrics.get("config", {})
+    k = cfg.get("eval", {}).get("replan_every", 5)
+    hz = cfg.get("trajectory", {}).get("sim_hz", 10.0)
+    return f"{k / hz:g} s"
+
+
 def fmt(v, spread=None) -> str:
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "—"

@@ -6,7 +6,7 @@ import json
 import math
 from pathlib import Path
 
-from magnified.report import IMITATION_COLUMNS, PLANNING_COLUMNS, decoding
+from magnified.report import IMITATION_COLUMNS, PLANNING_COLUMNS, decoding, replan_period
 from magnified.reproduce import (ABLATION_COLUMNS, ALPHA_SWEEP, DEFAULT_ALPHA, DEFAULT_RLFT, LEVEL_SWEEP,
                                  RLFT_VARIANTS, SFT_LABELS, SFT_VARIANTS, W_O_SWEEP, eval_dir)
 
@@ -44,6 +44,7 @@ def collect(root: Path, seeds: list[int]) -> dict:
                 out[loop][name]["num_scenes"] = [m["num_scenes"] for m in ms]
                 out[loop][name]["seed"] = [s for s, _ in found]
                 out[loop][name]["decoding"] = " / ".join(sorted({decoding(m) for m in ms}))  # a str: not per seed
+                out[loop][name]["replan"] = " / ".join(sorted({replan_period(m) for m in ms}))
     return out
 
 
@@ -170,11 +171,12 @@ def write_report(root: Path, seeds: list[int]) -> Path:
     n = next((r["num_scenes"][0] for r in opened.values()), 0)
     times = run_times(root)
     how = sorted({r["decoding"] for name, r in opened.items() if name != "constant_velocity"})
+    every = " / ".join(sorted({r["replan"] for r in closed.values()})) or "(not evaluated yet)"
     out = ["# MAGNIFIED: the paper's experiments at the embedded scale", "",
            f"`python -m magnified.reproduce`, seeds {', '.join(map(str, seeds))}; every number is the mean ± "
            f"standard deviation over seeds, on {n} eval scenes, {' / '.join(how) or 'no model evaluated yet'}. "
            "Open loop executes the t=0 plan; closed loop "
-           "re-plans every 0.5 s. Total compute: "
+           f"re-plans every {every}. Total compute: "
            f"{sum(times.values()) / 60:.0f} min over {len(times)} steps.", ""]
     imitation_labels = {"constant_velocity": "constant velocity", **SFT_LABELS, f"rlft_{DEFAULT_RLFT}": rlft_label(DEFAULT_RLFT)}
     out += ["## Imitation (open loop)", "", md_table(opened, imitation_labels, IMITATION_COLUMNS), ""]
