@@ -119,9 +119,10 @@ def demo_report(demo_dir: Path, elapsed_s: float | None) -> Path:
     divergence_plot(rows, demo_dir / "compounding.png")
     n = next(iter(rows.values()))["num_scenes"] if rows else 0
     how = f", {decoding(rows['SFT'])}" if "SFT" in rows else ""
+    every = f" Closed loop re-plans every {replan_period(rows['SFT'])}." if "SFT" in rows else ""
     out = [f"# MAGNIFIED demo report", "",
-           f"Embedded default: synthetic WOMD-format scenes, built-in vision-language planner{how}, {n} eval scenes.",
-           ""]
+           f"Embedded default: synthetic WOMD-format scenes, built-in vision-language planner{how}, {n} eval scenes."
+           + every, ""]
     if elapsed_s is not None:
         out += [f"Total time: {elapsed_s / 60:.1f} min (`bash scripts/demo.sh`, 2 CPU cores).", ""]
     for loop in ("open_loop", "closed_loop"):
