@@ -8,8 +8,11 @@ The grid (each cell once per seed):
                constant velocity, SFT and default RLFT also closed loop (re-plan every eval.replan_every)
 
 Every step is a real command (`python -m learner ...`, `python -m sim.closed_loop_eval ...`), run in
-its own process and logged to runs/reproduce/logs/. RLFT runs serially (`--serial`: on-policy, the
-actor in the learner process) so that the grid is deterministic per seed. The run is resumable: a
+its own process and logged to runs/reproduce/logs/. RLFT runs as the demo does, `python -m learner` with
+`python -m actors --n 2` as real processes over Zenoh (each cell on its own loopback port), so the grid
+measures the system users run; `--rlft-mode serial` runs it on-policy in the learner process instead
+(deterministic per seed, but it trains on lag-0 rollouts only and moves the policy less in the same
+steps: README, What we learned). The run is resumable: a
 finished step (its DONE marker) is skipped, an interrupted training run resumes from its newest
 checkpoint. It uses a GPU when present, since every command picks CUDA where it exists. At the end it
 writes runs/reproduce/report.md (imitation, planning and ablation tables, mean ± std over seeds),
@@ -64,6 +67,7 @@ class Step:
     out: Path
     needs: tuple[str, ...] = ()
     resumable: bool = False
+    companion: list[str] | None = None  # a command that runs beside argv (the actors of a distributed RLFT)
 
     @property
     def done(self) -> Path:
@@ -132,12 +136,16 @@ def plan(args: argparse.Namespace) -> list[Step]:
             if variant not in args.rlft_variants:
                 continue
             out = rlft_dir(root, variant, seed)
+            serial = args.rlft_mode == "serial"
+            seeds = [f"--set=rl.seed={seed}", f"--set=actor.seed={seed}"]
             steps.append(Step(
                 f"rlft/{out.name}",
-                [*py, "-m", "learner", "--stage", "rlft", "--serial", "--init", f"@{sft_dir(root, 'sft', seed)}",
-                 "--out", str(out), *scenes, *common, f"--set=rl.seed={seed}", f"--set=actor.seed={seed}",
+                [*py, "-m", "learner", "--stage", "rlft", *(["--serial"] if serial else []),
+                 "--init", f"@{sft_dir(root, 'sft', seed)}", "--out", str(out), *scenes, *common, *seeds,
                  *[f"--set={s}" for s in sets]],
-                out, (base,), resumable=True))
+                out, (base,), resumable=True,
+                companion=None if serial else [*py, "-m", "actors", "--n", str(args.actors), "--run", out.name,
+                                               *scenes, *common, *seeds, *[f"--set={s}" for s in sets]]))
             loops = ("open", "closed") if variant == DEFAULT_RLFT else ("open",)
             evaluate(f"rlft_{variant}", seed, f"@{out}", (f"rlft/{out.name}",), loops)
     return steps
@@ -155,6 +163,7 @@ class Runner:
         self.steps, self.root, self.jobs, self.dry_run = steps, root, max(1, jobs), dry_run
         self.logs = root / "logs"
         self.times: dict[str, float] = {}
+        self.companions: dict[str, subprocess.Popen] = {}  # step name -> the process beside it
         threads = max(1, (os.cpu_count() or 1) // self.jobs)
         self.env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", str(threads)),
                     "MPLBACKEND": "Agg", "PYTHONUNBUFFERED": "1"}
@@ -187,6 +196,7 @@ class Runner:
                 if proc.poll() is None:
                     continue
                 del running[name]
+                self.stop_companion(step)
                 took = time.monotonic() - started
                 if proc.returncode == 0:
                     step.done.write_text(json.dumps({"wall_s": round(took, 1)}))
@@ -210,13 +220,41 @@ class Runner:
         argv = list(step.argv) if self.dry_run else resolve(step.argv)
         if step.resumable and list((step.out / "checkpoints").glob("step_*")):
             argv.append("--resume")
+        companion = list(step.companion or [])
+        if companion:  # learner and actors meet on a loopback port of their own: cells may run side by side
+            from magnified.launch import free_port, loopback_args
+
+            link = loopback_args(free_port())
+            argv, companion = argv + link, companion + link
         print(f"  start {step.name}: {shlex.join(argv[1:])}", flush=True)
+        if companion:
+            print(f"    with {shlex.join(companion[1:])}", flush=True)
         if self.dry_run:
             return None
         self.logs.mkdir(parents=True, exist_ok=True)
         step.out.mkdir(parents=True, exist_ok=True)
         log = open(self.log_path(step), "ab")
-        return subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=self.env)
+        proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=self.env)
+        if companion:
+            side = open(self.log_path(step).with_suffix(".actors.log"), "ab")
+            self.companions[step.name] = subprocess.Popen(companion, stdout=side, stderr=subprocess.STDOUT,
+                                                          env={**self.env, "OMP_NUM_THREADS": "1"})
+        return proc
+
+    def stop_companion(self, step: Step, grace_s: float = 30.0) -> None:
+        """The actors leave when their learner says stop; any still there after `grace_s` are terminated."""
+        proc = self.companions.pop(step.name, None)
+        if proc is None:
+            return
+        try:
+            proc.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            proc.terminate()
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
 
 
 # ----------------------------------------------------------------------------- CLI
@@ -236,6 +274,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--eval-scenes", default=None, metavar="GLOB", help="eval scenes (default: data.eval_glob)")
     p.add_argument("--num-eval-scenes", type=int, default=500, help="eval scenes per evaluation, 0 = all (default: 500)")
     p.add_argument("--eval-workers", type=int, default=1, help="worker processes of each closed-loop evaluation")
+    p.add_argument("--rlft-mode", choices=("distributed", "serial"), default="distributed",
+                   help="RLFT as learner + actor processes over Zenoh, as in the demo (default), or --serial "
+                        "in the learner process")
+    p.add_argument("--actors", type=int, default=2, help="actor processes of each distributed RLFT run (default: 2)")
     p.add_argument("--sft-variants", nargs="+", default=list(SFT_VARIANTS), choices=list(SFT_VARIANTS),
                    help="SFT cells to run (default: all)")
     p.add_argument("--rlft-variants", nargs="+", default=list(RLFT_VARIANTS), choices=list(RLFT_VARIANTS),

@@ -42,7 +42,9 @@ def test_grid_runs_real_commands_resumes_and_reports(tiny_scenes, tmp_path, caps
     assert "8 steps, 0 already done, 8 to run" in first  # CV, SFT and RLFT: each run plus open and closed loop
     for step in ("sft/sft_s0", "rlft/w_o0.5_s0", "eval/open/sft_s0", "eval/closed/rlft_w_o0.5_s0"):
         assert (out / step / "DONE").exists(), step
-    assert (out / "rlft" / "w_o0.5_s0" / "rollouts").exists(), "RLFT ran (serially) and archived its rollouts"
+    assert (out / "rlft" / "w_o0.5_s0" / "rollouts").exists(), "RLFT ran and archived its rollouts"
+    actors_log = (out / "logs" / "rlft__w_o0.5_s0.actors.log").read_text()
+    assert "joined run 'w_o0.5_s0'" in actors_log, "the actors ran as their own processes, over Zenoh"
     results = json.loads((out / "results.json").read_text())
     assert set(results["metrics"]["open"]) == {"constant_velocity", "sft", "rlft_w_o=0.5"}
     report = (out / "report.md").read_text()
@@ -66,8 +68,13 @@ def test_plan_counts_the_whole_grid_and_resumes_interrupted_training(tmp_path, c
     assert all(n in by_name and names.index(n) < names.index(s.name) for s in steps for n in s.needs), \
         "every step comes after what it needs"
     rl = by_name["rlft/w_o0.25_s1"]
-    assert "--serial" in rl.argv and "--set=reward.w_o=0.25" in rl.argv and "--set=rl.seed=1" in rl.argv
+    assert "--serial" not in rl.argv and "--set=reward.w_o=0.25" in rl.argv and "--set=rl.seed=1" in rl.argv
+    assert rl.companion[1:5] == ["-m", "actors", "--n", "2"] and "--set=actor.seed=1" in rl.companion, \
+        "RLFT runs as learner + 2 actor processes, as the demo does"
     assert rl.needs == ("sft/sft_s1",)
+    serial = {s.name: s for s in reproduce.plan(reproduce.parse_args(["--out", str(tmp_path), "--rlft-mode",
+                                                                      "serial"]))}["rlft/w_o0.25_s1"]
+    assert "--serial" in serial.argv and serial.companion is None
     sft = by_name["sft/blackout_s0"]
     (sft.out / "checkpoints" / "step_0000002").mkdir(parents=True)
     runner = reproduce.Runner([sft], tmp_path, jobs=1, dry_run=True)
