@@ -68,6 +68,7 @@ class Step:
     needs: tuple[str, ...] = ()
     resumable: bool = False
     companion: list[str] | None = None  # a command that runs beside argv (the actors of a distributed RLFT)
+    actors: int = 0  # actor processes the companion starts; recorded in DONE for the report
 
     @property
     def done(self) -> Path:
@@ -143,7 +144,7 @@ def plan(args: argparse.Namespace) -> list[Step]:
                 [*py, "-m", "learner", "--stage", "rlft", *(["--serial"] if serial else []),
                  "--init", f"@{sft_dir(root, 'sft', seed)}", "--out", str(out), *scenes, *common, *seeds,
                  *[f"--set={s}" for s in sets]],
-                out, (base,), resumable=True,
+                out, (base,), resumable=True, actors=0 if serial else args.actors,
                 companion=None if serial else [*py, "-m", "actors", "--n", str(args.actors), "--run", out.name,
                                                *scenes, *common, *seeds, *[f"--set={s}" for s in sets]]))
             loops = ("open", "closed") if variant == DEFAULT_RLFT else ("open",)
@@ -199,7 +200,8 @@ class Runner:
                 self.stop_companion(step)
                 took = time.monotonic() - started
                 if proc.returncode == 0:
-                    step.done.write_text(json.dumps({"wall_s": round(took, 1)}))
+                    step.done.write_text(json.dumps({"wall_s": round(took, 1),
+                                                     **({"actors": step.actors} if step.actors else {})}))
                     finished.add(name)
                     status = "done"
                 else:

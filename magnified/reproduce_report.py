@@ -165,6 +165,18 @@ def run_times(root: Path) -> dict[str, float]:
     return times
 
 
+def rlft_mode(root: Path) -> str:
+    """How the finished RLFT cells ran, from their DONE markers: "learner + 2 actor processes" or serial."""
+    modes = set()
+    for done in root.glob("rlft/*/DONE"):
+        try:
+            n = int(json.loads(done.read_text()).get("actors", 0))
+        except (OSError, ValueError, TypeError, AttributeError):
+            continue
+        modes.add(f"`python -m learner` + {n} actor processes over Zenoh" if n else "`python -m learner --serial`")
+    return " / ".join(sorted(modes))
+
+
 def write_report(root: Path, seeds: list[int]) -> Path:
     data = collect(root, seeds)
     opened, closed = data["open"], data["closed"]
@@ -176,8 +188,9 @@ def write_report(root: Path, seeds: list[int]) -> Path:
            f"`python -m magnified.reproduce`, seeds {', '.join(map(str, seeds))}; every number is the mean ± "
            f"standard deviation over seeds, on {n} eval scenes, {' / '.join(how) or 'no model evaluated yet'}. "
            "Open loop executes the t=0 plan; closed loop "
-           f"re-plans every {every}. Total compute: "
-           f"{sum(times.values()) / 60:.0f} min over {len(times)} steps.", ""]
+           f"re-plans every {every}."
+           + (f" RLFT ran as {mode}." if (mode := rlft_mode(root)) else "")
+           + f" Total compute: {sum(times.values()) / 60:.0f} min over {len(times)} steps.", ""]
     imitation_labels = {"constant_velocity": "constant velocity", **SFT_LABELS, f"rlft_{DEFAULT_RLFT}": rlft_label(DEFAULT_RLFT)}
     out += ["## Imitation (open loop)", "", md_table(opened, imitation_labels, IMITATION_COLUMNS), ""]
     planning_labels = {"constant_velocity": "constant velocity", "sft": "SFT", f"rlft_{DEFAULT_RLFT}": rlft_label(DEFAULT_RLFT)}

@@ -45,10 +45,12 @@ def test_grid_runs_real_commands_resumes_and_reports(tiny_scenes, tmp_path, caps
     assert (out / "rlft" / "w_o0.5_s0" / "rollouts").exists(), "RLFT ran and archived its rollouts"
     actors_log = (out / "logs" / "rlft__w_o0.5_s0.actors.log").read_text()
     assert "joined run 'w_o0.5_s0'" in actors_log, "the actors ran as their own processes, over Zenoh"
+    assert json.loads((out / "rlft" / "w_o0.5_s0" / "DONE").read_text())["actors"] == 2
     results = json.loads((out / "results.json").read_text())
     assert set(results["metrics"]["open"]) == {"constant_velocity", "sft", "rlft_w_o=0.5"}
     report = (out / "report.md").read_text()
     assert "## Imitation (open loop)" in report and "| SFT | 1 |" in report and "RLFT (w_o = 0.5" in report
+    assert "RLFT ran as `python -m learner` + 2 actor processes over Zenoh." in report
 
     assert reproduce.main(args) == 0
     assert "8 already done, 0 to run" in capsys.readouterr().out, "finished steps are skipped"
@@ -149,3 +151,14 @@ def test_the_claim_compares_only_the_seeds_both_rows_have():
     (line,) = reproduce_report.claim_lines(data)
     # against seed 0's SFT alone: -10 % / -10 % / +5 %; against the 2-seed mean it would be +50 % overlap
     assert "seed 0 only" in line and "overlap rate -10.0%" in line and "the claim holds" in line
+
+
+def test_report_says_how_the_rlft_cells_ran(tmp_path):
+    assert reproduce_report.rlft_mode(tmp_path) == ""
+    (tmp_path / "rlft" / "w_o0_s0").mkdir(parents=True)
+    (tmp_path / "rlft" / "w_o0_s0" / "DONE").write_text(json.dumps({"wall_s": 1.0}))  # before DONE recorded actors
+    assert reproduce_report.rlft_mode(tmp_path) == "`python -m learner --serial`"
+    (tmp_path / "rlft" / "w_o1_s0").mkdir()
+    (tmp_path / "rlft" / "w_o1_s0" / "DONE").write_text(json.dumps({"wall_s": 1.0, "actors": 2}))
+    assert reproduce_report.rlft_mode(tmp_path) == \
+        "`python -m learner --serial` / `python -m learner` + 2 actor processes over Zenoh"
