@@ -235,12 +235,12 @@ class Runner:
             return None
         self.logs.mkdir(parents=True, exist_ok=True)
         step.out.mkdir(parents=True, exist_ok=True)
-        log = open(self.log_path(step), "ab")
-        proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=self.env)
+        with open(self.log_path(step), "ab") as log:  # the child keeps its own copy of the handle
+            proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=self.env)
         if companion:
-            side = open(self.log_path(step).with_suffix(".actors.log"), "ab")
-            self.companions[step.name] = subprocess.Popen(companion, stdout=side, stderr=subprocess.STDOUT,
-                                                          env={**self.env, "OMP_NUM_THREADS": "1"})
+            with open(self.log_path(step).with_suffix(".actors.log"), "ab") as side:
+                self.companions[step.name] = subprocess.Popen(companion, stdout=side, stderr=subprocess.STDOUT,
+                                                              env={**self.env, "OMP_NUM_THREADS": "1"})
         return proc
 
     def stop_companion(self, step: Step, grace_s: float = 30.0) -> None:
