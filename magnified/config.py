@@ -142,7 +142,7 @@ class RLConfig:
     lr_peak: float = _f(8e-5, "peak learning rate")
     warmup_frac: float = _f(0.2, "share of steps with linear warm-up, then constant")
     gamma: float = _f(1.0, "per-token discount of the reward-to-go (1: a waypoint's cost reaches every token before it)")
-    alpha: float = _f(0.5, "KL weight: (1-alpha) pg + alpha KL")
+    alpha: float = _f(0.7, "KL weight: (1-alpha) pg + alpha KL")
     value_coef: float = _f(0.5, "value-loss coefficient c_v")
     value_lr: float = _f(1e-3, "learning rate of the value head, constant from the first step; 0 = the policy's")
     kl_estimator: str = _f("exact", "exact (full vocabulary) | k1 | k3")

@@ -2,8 +2,8 @@
 
 The grid (each cell once per seed):
   SFT          sft (the default), blackout (black images), no_route (prompt without the route)
-  RLFT         from each seed's default SFT: w_o in {0, 0.25, 0.5, 0.75, 1}, alpha in {0, 0.1, 0.3, 0.5},
-               token- vs sequence-level reward (w_o = 0.5, alpha = 0.3, token is the shared default cell)
+  RLFT         from each seed's default SFT: w_o in {0, 0.25, 0.5, 0.75, 1}, alpha in {0, 0.1, 0.3, 0.5, 0.7},
+               token- vs sequence-level reward (w_o = 0.5, alpha = 0.7, token is the shared default cell)
   evaluation   every run on the eval split, open loop (one plan per scene, `--replan-every` = horizon);
                constant velocity, SFT and default RLFT also closed loop (re-plan every eval.replan_every)
 
@@ -46,12 +46,13 @@ RLFT_VARIANTS: dict[str, tuple[str, ...]] = {
     "alpha=0": ("rl.alpha=0.0",),
     "alpha=0.1": ("rl.alpha=0.1",),
     "alpha=0.3": ("rl.alpha=0.3",),
+    "alpha=0.5": ("rl.alpha=0.5",),
     # Sequence level puts the summed cost on the last token; it needs gamma = 1 (the default) to reach the others.
     "sequence": ("reward.level=sequence", "rl.gamma=1.0"),
 }
-DEFAULT_ALPHA = "0.5"  # configs/default.toml's rl.alpha: the DEFAULT_RLFT cell is the alpha sweep's 0.5
+DEFAULT_ALPHA = "0.7"  # configs/default.toml's rl.alpha: the DEFAULT_RLFT cell is the alpha sweep's 0.7
 W_O_SWEEP = ("w_o=0", "w_o=0.25", DEFAULT_RLFT, "w_o=0.75", "w_o=1")
-ALPHA_SWEEP = ("alpha=0", "alpha=0.1", "alpha=0.3", DEFAULT_RLFT)
+ALPHA_SWEEP = ("alpha=0", "alpha=0.1", "alpha=0.3", "alpha=0.5", DEFAULT_RLFT)
 LEVEL_SWEEP = (DEFAULT_RLFT, "sequence")
 ABLATION_COLUMNS = (("ade_8s", "ADE@8s [m]"), ("overlap_rate", "Overlap Rate"), ("offroad_rate", "Off-Road Rate"),
                     ("route_progress", "Route Progress"), ("parse_failure_rate", "Parse failures"))

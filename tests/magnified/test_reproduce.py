@@ -64,7 +64,7 @@ def test_plan_counts_the_whole_grid_and_resumes_interrupted_training(tmp_path, c
     args = reproduce.parse_args(["--out", str(tmp_path), "--seeds", "0", "1"])
     steps = reproduce.plan(args)
     names = [s.name for s in steps]
-    per_seed = 3 + 4 + 9 + 10  # SFT runs, their evals (SFT closed too), RLFT runs, their evals (default closed too)
+    per_seed = 3 + 4 + 10 + 11  # SFT runs, their evals (SFT closed too), RLFT runs, their evals (default closed too)
     assert len(steps) == 2 + 2 * per_seed and len(set(names)) == len(names)
     by_name = {s.name: s for s in steps}
     assert all(n in by_name and names.index(n) < names.index(s.name) for s in steps for n in s.needs), \
