@@ -165,6 +165,14 @@ def run_times(root: Path) -> dict[str, float]:
     return times
 
 
+def compute_line(times: dict[str, float]) -> str:
+    """The summed wall time of the finished steps, per kind (sft/, rlft/, eval/), whenever each ran."""
+    kinds = {k: sum(t for name, t in times.items() if name.split("/")[0] == k) for k in ("sft", "rlft", "eval")}
+    parts = ", ".join(f"{k.upper() if k != 'eval' else 'evaluation'} {t / 60:.0f} min" for k, t in kinds.items())
+    return (f"Compute, summed over the {len(times)} finished steps (steps finished by an earlier, resumed "
+            f"run included): {sum(times.values()) / 60:.0f} min ({parts}).")
+
+
 def rlft_mode(root: Path) -> str:
     """How the finished RLFT cells ran, from their DONE markers: "learner + 2 actor processes" or serial."""
     modes = set()
@@ -190,7 +198,7 @@ def write_report(root: Path, seeds: list[int]) -> Path:
            "Open loop executes the t=0 plan; closed loop "
            f"re-plans every {every}."
            + (f" RLFT ran as {mode}." if (mode := rlft_mode(root)) else "")
-           + f" Total compute: {sum(times.values()) / 60:.0f} min over {len(times)} steps.", ""]
+           + f" {compute_line(times)}", ""]
     imitation_labels = {"constant_velocity": "constant velocity", **SFT_LABELS, f"rlft_{DEFAULT_RLFT}": rlft_label(DEFAULT_RLFT)}
     out += ["## Imitation (open loop)", "", md_table(opened, imitation_labels, IMITATION_COLUMNS), ""]
     planning_labels = {"constant_velocity": "constant velocity", "sft": "SFT", f"rlft_{DEFAULT_RLFT}": rlft_label(DEFAULT_RLFT)}

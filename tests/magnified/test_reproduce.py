@@ -162,3 +162,9 @@ def test_report_says_how_the_rlft_cells_ran(tmp_path):
     (tmp_path / "rlft" / "w_o1_s0" / "DONE").write_text(json.dumps({"wall_s": 1.0, "actors": 2}))
     assert reproduce_report.rlft_mode(tmp_path) == \
         "`python -m learner --serial` / `python -m learner` + 2 actor processes over Zenoh"
+
+
+def test_the_compute_line_splits_sft_rlft_and_evaluation():
+    line = reproduce_report.compute_line({"sft/sft_s0": 600.0, "rlft/w_o0.5_s0": 120.0, "rlft/w_o1_s0": 60.0, "eval/open/sft_s0": 30.0})
+    assert "4 finished steps" in line and "14 min" in line
+    assert "SFT 10 min" in line and "RLFT 3 min" in line and "evaluation 0 min" in line
