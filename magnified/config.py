@@ -127,12 +127,15 @@ class RewardConfig:
     comfort: float = _f(0.0, "weight of the jerk comfort term (off by default)")
     progress: float = _f(0.0, "weight of the route-progress term (off by default)")
     infeasibility: float = _f(0.0, "weight of the kinematic-infeasibility term (off by default)")
+    scale: float = _f(1.0, "multiplies every reward and penalty; 0 is the no-reward control (the same update, no signal)")
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.w_o <= 1.0:
             raise ConfigError(f"reward.w_o must be in [0, 1], not {self.w_o}")
         if self.level not in ("token", "sequence"):
             raise ConfigError(f"reward.level must be token or sequence, not {self.level!r}")
+        if not self.scale >= 0.0:
+            raise ConfigError(f"reward.scale must be >= 0, not {self.scale}")
 
 
 @dataclass(frozen=True)

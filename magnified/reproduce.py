@@ -3,7 +3,8 @@
 The grid (each cell once per seed):
   SFT          sft (the default), blackout (black images), no_route (prompt without the route)
   RLFT         from each seed's default SFT: w_o in {0, 0.25, 0.5, 0.75, 1}, alpha in {0, 0.1, 0.3, 0.5, 0.7},
-               token- vs sequence-level reward (w_o = 0.5, alpha = 0.7, token is the shared default cell)
+               token- vs sequence-level reward (w_o = 0.5, alpha = 0.7, token is the shared default cell),
+               and the no-reward control (the default cell with reward.scale = 0)
   evaluation   every run on the eval split, open loop (one plan per scene, `--replan-every` = horizon);
                constant velocity, SFT and default RLFT also closed loop (re-plan every eval.replan_every)
 
@@ -37,6 +38,7 @@ SFT_VARIANTS: dict[str, tuple[str, ...]] = {
 }
 SFT_LABELS = {"sft": "SFT", "blackout": "SFT, blackout images", "no_route": "SFT, without route"}
 DEFAULT_RLFT = "w_o=0.5"
+NO_REWARD = "no_reward"
 RLFT_VARIANTS: dict[str, tuple[str, ...]] = {
     "w_o=0": ("reward.w_o=0.0",),
     "w_o=0.25": ("reward.w_o=0.25",),
@@ -49,6 +51,9 @@ RLFT_VARIANTS: dict[str, tuple[str, ...]] = {
     "alpha=0.5": ("rl.alpha=0.5",),
     # Sequence level puts the summed cost on the last token; it needs gamma = 1 (the default) to reach the others.
     "sequence": ("reward.level=sequence", "rl.gamma=1.0"),
+    # The control: the default cell's 40 updates with every reward 0. What it changes against SFT is what the
+    # update does with no signal (the fresh value head's errors, whitened, and the sampling noise).
+    NO_REWARD: ("reward.scale=0.0",),
 }
 DEFAULT_ALPHA = "0.7"  # configs/default.toml's rl.alpha: the DEFAULT_RLFT cell is the alpha sweep's 0.7
 W_O_SWEEP = ("w_o=0", "w_o=0.25", DEFAULT_RLFT, "w_o=0.75", "w_o=1")

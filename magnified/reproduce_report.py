@@ -7,7 +7,7 @@ import math
 from pathlib import Path
 
 from magnified.report import IMITATION_COLUMNS, PLANNING_COLUMNS, decoding, replan_period
-from magnified.reproduce import (ABLATION_COLUMNS, ALPHA_SWEEP, DEFAULT_ALPHA, DEFAULT_RLFT, LEVEL_SWEEP,
+from magnified.reproduce import (ABLATION_COLUMNS, ALPHA_SWEEP, DEFAULT_ALPHA, DEFAULT_RLFT, LEVEL_SWEEP, NO_REWARD,
                                  RLFT_VARIANTS, SFT_LABELS, SFT_VARIANTS, W_O_SWEEP, eval_dir)
 
 
@@ -70,6 +70,8 @@ def rlft_label(variant: str) -> str:
         return f"RLFT (w_o = 0.5, α = {DEFAULT_ALPHA}, token)"
     if variant == "sequence":
         return "RLFT, sequence-level reward"
+    if variant == NO_REWARD:
+        return "RLFT, no reward (control)"
     key, value = variant.split("=")
     return f"RLFT, {'α' if key == 'alpha' else key} = {value}"
 
@@ -95,12 +97,13 @@ def on_seeds(row: dict, seeds: list[int]) -> dict:
     return {k: [v[row["seed"].index(s)] for s in seeds] if isinstance(v, list) else v for k, v in row.items()}
 
 
-def claim_lines(data: dict) -> list[str]:
-    """The paper's claim, RLFT (w_o=0.5) against SFT, on the seeds both have: their mean, and each alone."""
+def claim_lines(data: dict, variant: str = DEFAULT_RLFT, loops: tuple[str, ...] = ("open", "closed"),
+                what: str = "the claim") -> list[str]:
+    """The paper's claim, RLFT `variant` (w_o=0.5) against SFT, on the seeds both have: their mean, and each alone."""
     lines = []
-    for loop in ("open", "closed"):
+    for loop in loops:
         rows = data[loop]
-        sft, rlft = rows.get("sft"), rows.get(f"rlft_{DEFAULT_RLFT}")
+        sft, rlft = rows.get("sft"), rows.get(f"rlft_{variant}")
         if sft is None or rlft is None:
             continue
         shared = [s for s in rlft["seed"] if s in sft["seed"]]
@@ -117,7 +120,7 @@ def claim_lines(data: dict) -> list[str]:
                                 f"{100 * rs['ade_8s']:+.1f}% ({'holds' if ok else 'does not hold'})")
         over = "mean over seeds" if len(shared) > 1 else f"seed {shared[0]} only (the others are not finished)"
         lines.append(f"- {loop} loop, {over}: overlap rate {100 * r['overlap_rate']:+.1f}%, off-road rate "
-                     f"{100 * r['offroad_rate']:+.1f}%, ADE@8s {100 * r['ade_8s']:+.1f}% → the claim "
+                     f"{100 * r['offroad_rate']:+.1f}%, ADE@8s {100 * r['ade_8s']:+.1f}% → {what} "
                      f"{'holds' if holds else 'does NOT hold'}"
                      + (f"; per seed (overlap / off-road / ADE): {'; '.join(per_seed)}" if len(per_seed) > 1 else ""))
     return lines
@@ -205,6 +208,13 @@ def write_report(root: Path, seeds: list[int]) -> Path:
     for loop, rows in (("open", opened), ("closed", closed)):
         out += [f"## Planning ({loop} loop)", "", md_table(rows, planning_labels, PLANNING_COLUMNS), ""]
     out += ["## The claim: RLFT (w_o = 0.5) against SFT", ""] + (claim_lines(data) or ["- not evaluated yet"]) + [""]
+    if f"rlft_{NO_REWARD}" in opened:
+        labels = {"sft": "SFT", f"rlft_{NO_REWARD}": rlft_label(NO_REWARD), f"rlft_{DEFAULT_RLFT}": rlft_label(DEFAULT_RLFT)}
+        out += ["## Control: the same RLFT with no reward (open loop)", "",
+                "`reward.scale = 0`: the default cell's updates with every reward and penalty 0. What it changes "
+                "against SFT is what the update does without any signal; RLFT's effect is its distance from this row.",
+                "", md_table(opened, labels, ABLATION_COLUMNS), ""]
+        out += claim_lines(data, NO_REWARD, ("open",), "read as RLFT's, the claim") + [""]
     for title, sweep in (("w_o trade-off", W_O_SWEEP), ("KL weight α", ALPHA_SWEEP),
                          ("token- vs sequence-level reward", LEVEL_SWEEP)):
         labels = {"sft": "SFT", **{f"rlft_{v}": rlft_label(v) for v in sweep}}

@@ -85,7 +85,9 @@ class Reward:
         unknown = sorted(set(w) - set(TERMS))
         if unknown:
             raise RewardError(f"unknown reward term(s) {unknown}; known: {sorted(TERMS)}")
-        self.weights = {name: float(v) for name, v in w.items() if v != 0.0}
+        # reward.scale multiplies every weight and the parse-failure penalty: 0 leaves no reward at all.
+        self.weights = {name: float(v) * self.cfg.scale for name, v in w.items() if v * self.cfg.scale != 0.0}
+        self.parse_failure_penalty = float(self.cfg.parse_failure_penalty) * self.cfg.scale
 
     def waypoint_rewards(self, costs: WaypointCosts) -> RewardTerms:
         """Reward per waypoint (N,), 0 at invalid waypoints, with each term's share for logging."""
@@ -99,7 +101,7 @@ class Reward:
                       failure_token: int | None, missing_waypoints: int = 0) -> np.ndarray:
         """token_rewards with this reward's level and parse-failure penalty, charged once per waypoint the
         plan failed to write (at least once), so stopping early never costs less than the waypoints it skips."""
-        penalty = self.cfg.parse_failure_penalty * max(1, int(missing_waypoints))
+        penalty = self.parse_failure_penalty * max(1, int(missing_waypoints))
         return token_rewards(waypoint_rewards, waypoint_token, num_tokens, failure_token, penalty, self.cfg.level)
 
 

@@ -51,7 +51,7 @@ def score_plan(scene: Scene, plan: PlanResult, cfg: Config, reward: Reward) -> S
                                    plan.alignment.failure_token, missing_waypoints=missing)
     summed = {name: float(v[:k].sum()) for name, v in terms.terms.items()}
     if plan.alignment.failure_token is not None:
-        summed["parse_failure"] = -float(reward.cfg.parse_failure_penalty) * max(1, missing)
+        summed["parse_failure"] = -reward.parse_failure_penalty * max(1, missing)
     return ScoredPlan(token_rewards=rewards, overlap=wc.overlap[:k], offroad=wc.offroad[:k], terms=summed,
                       costs=costs)
 

@@ -64,7 +64,7 @@ def test_plan_counts_the_whole_grid_and_resumes_interrupted_training(tmp_path, c
     args = reproduce.parse_args(["--out", str(tmp_path), "--seeds", "0", "1"])
     steps = reproduce.plan(args)
     names = [s.name for s in steps]
-    per_seed = 3 + 4 + 10 + 11  # SFT runs, their evals (SFT closed too), RLFT runs, their evals (default closed too)
+    per_seed = 3 + 4 + 11 + 12  # SFT runs, their evals (SFT closed too), RLFT runs, their evals (default closed too)
     assert len(steps) == 2 + 2 * per_seed and len(set(names)) == len(names)
     by_name = {s.name: s for s in steps}
     assert all(n in by_name and names.index(n) < names.index(s.name) for s in steps for n in s.needs), \
@@ -168,3 +168,25 @@ def test_the_compute_line_splits_sft_rlft_and_evaluation():
     line = reproduce_report.compute_line({"sft/sft_s0": 600.0, "rlft/w_o0.5_s0": 120.0, "rlft/w_o1_s0": 60.0, "eval/open/sft_s0": 30.0})
     assert "4 finished steps" in line and "14 min" in line
     assert "SFT 10 min" in line and "RLFT 3 min" in line and "evaluation 0 min" in line
+
+
+def test_report_sets_rlft_beside_the_no_reward_control(tmp_path):
+    for seed in (0, 1):
+        fake_eval(tmp_path, "sft", seed, "open", overlap_rate=0.20, offroad_rate=0.10)
+        fake_eval(tmp_path, "rlft_w_o=0.5", seed, "open", overlap_rate=0.15, offroad_rate=0.08)
+    assert "no reward" not in reproduce_report.write_report(tmp_path, [0, 1]).read_text()  # no control run: no section
+    for seed in (0, 1):
+        fake_eval(tmp_path, f"rlft_{reproduce.NO_REWARD}", seed, "open", overlap_rate=0.16, offroad_rate=0.11)
+    report = reproduce_report.write_report(tmp_path, [0, 1]).read_text()
+    assert "## Control: the same RLFT with no reward (open loop)" in report
+    assert "| RLFT, no reward (control) | 2 | 5.000 ± 0.000 | 0.160 ± 0.000 | 0.110 ± 0.000 |" in report
+    assert "open loop, mean over seeds: overlap rate -20.0%, off-road rate +10.0%, ADE@8s +0.0% → read as RLFT's, " \
+           "the claim does NOT hold" in report
+
+
+def test_the_no_reward_cell_zeroes_every_reward():
+    from magnified.config import load_config
+    from magnified.rewards import Reward
+
+    cfg = load_config(None, list(reproduce.RLFT_VARIANTS[reproduce.NO_REWARD]))
+    assert cfg.reward.scale == 0.0 and Reward(cfg.reward).weights == {} and Reward(cfg.reward).parse_failure_penalty == 0

@@ -130,3 +130,23 @@ def test_parse_failure_is_charged_per_unwritten_waypoint():
     # A malformed plan that wrote every waypoint still pays the penalty once.
     r = reward.token_rewards(np.zeros(16), np.arange(16), 20, 19, missing_waypoints=0)
     assert r[19] == -0.5
+
+
+def test_reward_scale_multiplies_every_reward_and_zero_is_the_no_reward_control():
+    costs = _costs([0, 1, 2, 0], [0, 0, 1, 1])
+    base = Reward(RewardConfig()).waypoint_rewards(costs)
+    half = Reward(RewardConfig(scale=0.5)).waypoint_rewards(costs)
+    np.testing.assert_allclose(half.total, 0.5 * base.total)
+    assert base.total.min() < 0
+    off = Reward(RewardConfig(scale=0.0))
+    assert not off.waypoint_rewards(costs).total.any() and off.weights == {}
+    # The parse-failure penalty is scaled too: with scale 0 a broken plan costs nothing.
+    np.testing.assert_array_equal(off.token_rewards(np.zeros(2), np.array([3, 7]), 10, 9, missing_waypoints=14), 0.0)
+    assert Reward(RewardConfig(scale=2.0)).token_rewards(np.zeros(1), np.array([1]), 4, 3)[3] == -2.0
+
+
+def test_a_negative_reward_scale_is_an_error():
+    from magnified.config import ConfigError
+
+    with pytest.raises(ConfigError, match="reward.scale"):
+        RewardConfig(scale=-1.0)
