@@ -99,7 +99,8 @@ def on_seeds(row: dict, seeds: list[int]) -> dict:
 
 def claim_lines(data: dict, variant: str = DEFAULT_RLFT, loops: tuple[str, ...] = ("open", "closed"),
                 what: str = "the claim") -> list[str]:
-    """The paper's claim, RLFT `variant` (w_o=0.5) against SFT, on the seeds both have: their mean, and each alone."""
+    """The paper's claim for the RLFT cell `variant` (default: w_o = 0.5) against SFT, on the seeds both have:
+    their mean, and each alone. `what` names the verdict ("the claim holds" / "... does NOT hold")."""
     lines = []
     for loop in loops:
         rows = data[loop]
