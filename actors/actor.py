@@ -9,13 +9,13 @@ import time
 import numpy as np
 import torch
 
-from magnified.checkpoint import CheckpointError, load_state_tensors
+from magnified.io.checkpoint import CheckpointError, load_state_tensors
 from magnified.config import Config
-from magnified.planner import ModelPlanner
-from magnified.rewards import Reward
-from magnified.scoring import collect_rollouts
-from magnified.transport import ActorEndpoint, WeightsRefused, open_session, resolve_run
-from magnified.weights import policy_from_weights, unpack_weights
+from magnified.policy.planner import ModelPlanner
+from magnified.rl.rewards import Reward
+from magnified.rl.scoring import collect_rollouts
+from magnified.transport.endpoints import ActorEndpoint, WeightsRefused, open_session, resolve_run
+from magnified.io.weights import policy_from_weights, unpack_weights
 
 log = logging.getLogger("actors")
 
@@ -128,7 +128,7 @@ class Actor:
 
 def actor_main(index: int, count: int, cfg: Config, scenes: str, run: str) -> None:
     """Entry point of actor process `index` of `count` (run under multiprocessing spawn)."""
-    from sim.womd import SceneDataset
+    from sim.scenes.womd import SceneDataset
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s", datefmt="%H:%M:%S")
     torch.set_num_threads(1)

@@ -9,9 +9,9 @@ import numpy as np
 import torch
 
 from magnified.config import load_config
-from magnified.policy import build_policy
-from magnified.tokenizer import build_tokenizer
-from magnified.trajectory_text import encode_plan
+from magnified.policy.base import build_policy
+from magnified.inputs.tokenizer import build_tokenizer
+from magnified.inputs.codec import encode_plan
 
 
 def default_output_tokens(cfg, tok) -> int:

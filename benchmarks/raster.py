@@ -17,11 +17,11 @@ import highway_env  # noqa: E402,F401  (registers the envs)
 import numpy as np  # noqa: E402
 
 from magnified.config import RasterConfig, load_config  # noqa: E402
-from magnified.prompt import build_prompt  # noqa: E402
-from magnified.raster import render  # noqa: E402
-from magnified.tokenizer import BuiltinTokenizer, HFTokenizer  # noqa: E402
-from magnified.trajectory_text import encode_plan  # noqa: E402
-from sim.highway import HighwayAdapter  # noqa: E402
+from magnified.inputs.prompt import build_prompt  # noqa: E402
+from magnified.inputs.raster import render  # noqa: E402
+from magnified.inputs.tokenizer import BuiltinTokenizer, HFTokenizer  # noqa: E402
+from magnified.inputs.codec import encode_plan  # noqa: E402
+from sim.scenes.highway.adapter import HighwayAdapter  # noqa: E402
 
 
 def per_second(fn, seconds: float) -> float:

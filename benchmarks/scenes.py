@@ -12,9 +12,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script from anywhere
 
-from magnified.scene import FeatureKind, MapFeature, Roadgraph, Scene, Tracks  # noqa: E402
-from sim.tfrecord import iter_records  # noqa: E402
-from sim.womd import iter_scenes, write_scenes  # noqa: E402
+from magnified.types.scene import FeatureKind, MapFeature, Roadgraph, Scene, Tracks  # noqa: E402
+from sim.scenes.tfrecord import iter_records  # noqa: E402
+from sim.scenes.womd import iter_scenes, write_scenes  # noqa: E402
 
 MB = 1e6
 
@@ -113,9 +113,9 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def bench_generator(num_scenes: int = 60, seed: int = 0) -> dict:
-    """Synthetic generator scenes/s (sim.synthetic.generate_scenes, checks and retries included), against
-    encoding and writing the same scenes as a Scenario TFRecord shard (sim.womd.write_scenes)."""
-    from sim.synthetic import generate_scenes
+    """Synthetic generator scenes/s (sim.scenes.synthetic.generate.generate_scenes, checks and retries included), against
+    encoding and writing the same scenes as a Scenario TFRecord shard (sim.scenes.womd.write_scenes)."""
+    from sim.scenes.synthetic.generate import generate_scenes
 
     next(iter(generate_scenes(1, seed + 1)))  # warm imports and caches outside the timing
     start = time.perf_counter()
@@ -131,7 +131,7 @@ def bench_generator(num_scenes: int = 60, seed: int = 0) -> dict:
           f"({gen * 9.1:.0f} x real time of 9.1 s logs), {size / num_scenes / 1e3:.0f} kB per scene")
     print(f"encode + write of the same scenes: {write:.1f} scenes/s; generate / write = {gen / write:.2f}")
     result = {"name": "synthetic_generator_scenes_per_s", "value": round(gen, 1), "unit": "scenes/s",
-              "baseline": "encode + write (sim.womd.write_scenes) of the same scenes", "baseline_value": round(write, 1),
+              "baseline": "encode + write (sim.scenes.womd.write_scenes) of the same scenes", "baseline_value": round(write, 1),
               "ratio": round(gen / write, 3)}
     print(json.dumps(result))
     return result

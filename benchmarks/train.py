@@ -9,8 +9,8 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from magnified.config import load_config
-from magnified.policy import build_policy, sft_loss
-from magnified.tokenizer import build_tokenizer
+from magnified.policy.base import build_policy, sft_loss
+from magnified.inputs.tokenizer import build_tokenizer
 
 
 def matmul_flops_per_s(n: int, seconds: float) -> float:

@@ -42,14 +42,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.stage == "sft":
         from learner.sft import main as sft_main
-        from magnified.checkpoint import CheckpointError
+        from magnified.io.checkpoint import CheckpointError
         args.out = args.out or SFT_RUN
         try:
             return sft_main(args, cfg)
         except (CheckpointError, FileNotFoundError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
-    from magnified.checkpoint import latest_checkpoint
+    from magnified.io.checkpoint import latest_checkpoint
     if args.init is None and not args.resume:
         newest = latest_checkpoint(SFT_RUN)
         if newest is None:

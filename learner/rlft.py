@@ -13,13 +13,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from learner.learner import RLFTLearner, frozen_copy, reset_value_head, rollouts_to_batch
-from magnified.archive import ArchiveWriter
-from magnified.checkpoint import (checkpoint_dir, latest_checkpoint, load_checkpoint, load_optimizer_state,
+from magnified.rl.update import RLFTLearner, frozen_copy, reset_value_head, rollouts_to_batch
+from magnified.io.archive import ArchiveWriter
+from magnified.io.checkpoint import (checkpoint_dir, latest_checkpoint, load_checkpoint, load_optimizer_state,
                                   read_state, save_checkpoint)
 from magnified.config import Config, to_dict
-from magnified.rollout import RolloutData
-from magnified.weights import pack_weights
+from magnified.io.rollout import RolloutData
+from magnified.io.weights import pack_weights
 
 log = logging.getLogger("learner")
 PROGRESS_FILE = "progress.jsonl"  # RUN/progress.jsonl: one JSON line per training step
@@ -226,8 +226,8 @@ def main(args, cli_cfg: Config) -> int:
     """`python -m learner --stage rlft`: serve the actors and train."""
     from torch.utils.tensorboard import SummaryWriter
 
-    from magnified.rollout import RolloutLimits
-    from magnified.transport import LearnerEndpoint, open_session
+    from magnified.io.rollout import RolloutLimits
+    from magnified.transport.endpoints import LearnerEndpoint, open_session
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s", datefmt="%H:%M:%S")
     out = Path(args.out or "runs/rlft")
@@ -247,7 +247,7 @@ def main(args, cli_cfg: Config) -> int:
     with contextlib.ExitStack() as stack:
         if getattr(args, "serial", False):
             from learner.serial import SerialEndpoint
-            from sim.womd import SceneDataset
+            from sim.scenes.womd import SceneDataset
 
             log.info("run %r: serial learner (actor in this process), init %s", worker.run, worker.init)
             endpoint = stack.enter_context(SerialEndpoint(worker, SceneDataset(args.scenes or worker.cfg.data.train_glob)))

@@ -3,7 +3,7 @@
 The learner's endpoint interface (publish_weights, take, live_actors, ...) served in-process: `take`
 samples fresh rollouts with the learner's current weights through the same `collect_rollouts` path as
 the actor processes, so every batch is on-policy (lag 0) and no network is involved. This is for a
-single machine, debugging, and the experiment grid of `python -m magnified.reproduce`; the distributed
+single machine, debugging, and the experiment grid of `python -m experiments.reproduce`; the distributed
 path (learner + `python -m actors`) trains the same loss on the same rollouts.
 """
 from __future__ import annotations
@@ -14,10 +14,10 @@ from collections import Counter
 import numpy as np
 import torch
 
-from magnified.planner import ModelPlanner
-from magnified.rewards import Reward
-from magnified.rollout import RolloutData
-from magnified.scoring import collect_rollouts
+from magnified.policy.planner import ModelPlanner
+from magnified.rl.rewards import Reward
+from magnified.io.rollout import RolloutData
+from magnified.rl.scoring import collect_rollouts
 
 ACTOR_ID = "serial"
 
@@ -69,7 +69,7 @@ class SerialEndpoint:
 
     def stats(self):
         """The intake counters of the network endpoint: everything made here is accepted."""
-        from magnified.transport import IntakeStats
+        from magnified.transport.endpoints import IntakeStats
 
         return IntakeStats(messages=0, bytes=0, accepted=self.made, rejected={}, dropped_full=0, queue_depth=0,
                            per_actor={ACTOR_ID: self.made})

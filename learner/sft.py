@@ -15,17 +15,17 @@ from typing import Any
 import numpy as np
 import torch
 
-from magnified.checkpoint import (CheckpointError, checkpoint_dir, latest_checkpoint, load_checkpoint,
+from magnified.io.checkpoint import (CheckpointError, checkpoint_dir, latest_checkpoint, load_checkpoint,
                                   load_optimizer_state, load_train_weights, restore_rng, save_checkpoint)
 from magnified.config import Config, SFTConfig
-from magnified.inputs import collate, make_example
-from magnified.metrics import ade_fde, logged_future
-from magnified.policy import Policy, build_policy, pick_device, sft_loss
-from magnified.route import with_route
-from magnified.scene import Scene
-from magnified.tokenizer import build_tokenizer
-from magnified.planner import ModelPlanner
-from magnified.trajectory_text import upsample
+from magnified.inputs.example import collate, make_example
+from magnified.metrics.planning import ade_fde, logged_future
+from magnified.policy.base import Policy, build_policy, pick_device, sft_loss
+from magnified.types.route import with_route
+from magnified.types.scene import Scene
+from magnified.inputs.tokenizer import build_tokenizer
+from magnified.policy.planner import ModelPlanner
+from magnified.inputs.codec import upsample
 
 EVAL_KEYS = ("ade_3s", "ade_5s", "ade_8s", "fde_3s", "fde_5s", "fde_8s", "parse_failure_rate")
 
@@ -161,8 +161,8 @@ def plan_greedy(policy: Policy, tokenizer: Any, cfg: Config, scenes: list[Scene]
 
 
 def constant_velocity_plans(scenes: list[Scene], cfg: Config) -> list[np.ndarray]:
-    """The constant-velocity baseline at output_hz (sim.policies, the evaluator's own baseline)."""
-    from sim.policies import ConstantVelocityPlanner
+    """The constant-velocity baseline at output_hz (sim.eval.baselines, the evaluator's own baseline)."""
+    from sim.eval.baselines import ConstantVelocityPlanner
     return [r.xy for r in ConstantVelocityPlanner(cfg).plan(scenes)]
 
 
@@ -239,7 +239,7 @@ def make_optimizer(policy: torch.nn.Module, sft: SFTConfig) -> torch.optim.AdamW
 
 
 def _load_eval_scenes(glob: str, cfg: Config) -> list[Scene]:
-    from sim.womd import SceneDataset
+    from sim.scenes.womd import SceneDataset
     if cfg.sft.eval_scenes <= 0 or not glob:
         return []
     data = SceneDataset(glob, skip_bad=cfg.data.skip_bad_records)
@@ -253,7 +253,7 @@ def train_sft(cfg: Config, scenes_glob: str, out_dir: str | Path, eval_glob: str
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
-    from sim.womd import SceneDataset
+    from sim.scenes.womd import SceneDataset
 
     t_start = time.time()
     out = Path(out_dir)

@@ -37,7 +37,7 @@ wait $learner_pid
 wait $actors_pid || true
 trap - EXIT
 RLFT_CKPT=$(ls -d "$DEMO"/rlft/checkpoints/step_* | sort | tail -n 1)
-python -m magnified.archive info "$DEMO/rlft/rollouts" | head -n 12
+python -m magnified.io.archive info "$DEMO/rlft/rollouts" | head -n 12
 
 say "4/5 evaluation, open and closed loop, on data/synthetic/eval"
 for policy in constant_velocity sft rlft; do
@@ -54,4 +54,4 @@ for policy in constant_velocity sft rlft; do
 done
 
 say "5/5 report"
-python -m magnified.report "$DEMO" --elapsed-s $(( $(date +%s) - start ))
+python -m experiments.report "$DEMO" --elapsed-s $(( $(date +%s) - start ))

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
-from magnified.scene import Scene
+from magnified.types.scene import Scene
 
 IDM_MIN_GAP = 2.0  # s0 [m]
 IDM_TIME_HEADWAY = 2.0  # T [s]

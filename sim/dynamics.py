@@ -6,7 +6,7 @@ from typing import Callable
 
 import numpy as np
 
-from magnified.geometry import plan_headings
+from magnified.metrics.geometry import plan_headings
 
 MAX_ACCEL = 6.0  # [m/s^2] bicycle: |acceleration| clip
 MAX_CURVATURE = 0.3  # [1/m] bicycle: |curvature| clip
@@ -54,7 +54,7 @@ def _check_inputs(plan_xy: np.ndarray, pose0: np.ndarray) -> tuple[np.ndarray, n
 
 
 def waypoint(plan_xy: np.ndarray, pose0: np.ndarray, dt: float) -> EgoRollout:
-    """Follow the plan exactly: positions are the plan, headings its tangent (magnified.geometry.plan_headings,
+    """Follow the plan exactly: positions are the plan, headings its tangent (magnified.metrics.geometry.plan_headings,
     the same rule the metrics use, held through stops), speeds its step lengths / dt."""
     plan_xy, pose0 = _check_inputs(plan_xy, pose0)
     heading = plan_headings(plan_xy, pose0[:, 2], origin_xy=pose0[:, :2])  # (B, T)

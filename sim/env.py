@@ -8,12 +8,12 @@ import numpy as np
 from gymnasium import spaces
 
 from magnified.config import Config, load_config
-from magnified.geometry import box_corners
-from magnified.metrics import road_edge_index, score_plans_against
-from magnified.raster import render as render_raster
-from magnified.route import sample_route
-from magnified.scene import Frame, Scene
-from magnified.trajectory_text import upsample
+from magnified.metrics.geometry import box_corners
+from magnified.metrics.planning import road_edge_index, score_plans_against
+from magnified.inputs.raster import render as render_raster
+from magnified.types.route import sample_route
+from magnified.types.scene import Frame, Scene
+from magnified.inputs.codec import upsample
 from sim import simulator
 from sim.dynamics import get_dynamics
 
@@ -27,7 +27,7 @@ class LogReplayEnv(gym.Env):
     """One log scene per episode, simulated at 10 Hz from its current time for 8 s.
 
     Observation (Dict), in the SDC's frame at the current step:
-      raster        (H, W, 3) uint8, magnified.raster of the simulated past
+      raster        (H, W, 3) uint8, magnified.inputs.raster of the simulated past
       ego           (4,) float32 [speed m/s, vx m/s, vy m/s, length m]
       agents        (MAX_AGENTS, 6) float32 [x, y, heading, vx, vy, length] of the nearest valid agents
       agents_valid  (MAX_AGENTS,) int8, 1 where a row holds an agent
@@ -46,7 +46,7 @@ class LogReplayEnv(gym.Env):
                  render_mode: str | None = None):
         self.cfg = config if isinstance(config, Config) else load_config(config)
         if scenes is None or isinstance(scenes, str):
-            from sim.womd import SceneDataset
+            from sim.scenes.womd import SceneDataset
 
             scenes = SceneDataset(scenes or self.cfg.data.eval_glob)
         if len(scenes) == 0:
@@ -136,7 +136,7 @@ class LogReplayEnv(gym.Env):
     def render(self):
         if self.render_mode != "rgb_array" or self.state is None:
             return None
-        from sim.video import draw_frame
+        from sim.eval.video import draw_frame
 
         return draw_frame(self.state, self.state.timestep, tuple(self._plans))
 

@@ -16,8 +16,8 @@ from typing import Callable, Iterator
 from tqdm import tqdm
 
 from magnified.config import ConfigError, add_config_args, config_from_args
-from magnified.scene import Scene
-from sim.womd import write_scenes
+from magnified.types.scene import Scene
+from sim.scenes.womd import write_scenes
 
 EVAL_SEED_OFFSET = 1_000_003
 SHARD_NAME = "scenes.tfrecord-{:05d}-of-{:05d}"
@@ -25,12 +25,12 @@ _SHARD_RE = re.compile(r"scenes\.tfrecord-\d{5}-of-\d{5}$")
 
 
 def _synthetic(num_scenes: int, seed: int, env_id: str) -> Iterator[Scene]:
-    from sim.synthetic import generate_scenes
+    from sim.scenes.synthetic.generate import generate_scenes
     return generate_scenes(num_scenes, seed)
 
 
 def _highway(num_scenes: int, seed: int, env_id: str) -> Iterator[Scene]:
-    from sim.highway import record_scenes  # imported lazily: highway-env is heavy
+    from sim.scenes.highway.adapter import record_scenes  # imported lazily: highway-env is heavy
     return record_scenes(env_id, num_scenes, seed)
 
 

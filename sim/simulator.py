@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from magnified.route import with_route
-from magnified.scene import Route, Scene, TrafficLights, Tracks
+from magnified.types.route import with_route
+from magnified.types.scene import Route, Scene, TrafficLights, Tracks
 from sim.agents import AGENT_MODELS, IDMState, idm_init, idm_step, log_replay
 
 SIM_HZ = 10.0  # [Hz] simulation rate (WOMD's log rate)
@@ -154,7 +154,7 @@ def step(state: SimState, ego_action: np.ndarray) -> SimState:
 def _remaining_route(route: Route, steps_done: int) -> Route:
     """The route from the current step on: route point k is where the log is k + 1 steps after now.
 
-    The route is time-indexed (magnified.route.build_route: one point per 10 Hz step after t0), and
+    The route is time-indexed (magnified.types.route.build_route: one point per 10 Hz step after t0), and
     the model learned to read it that way, so the closed loop drops the steps already simulated
     rather than cutting it spatially at the ego: a spatial cut shifts every point's timing.
     """

@@ -7,8 +7,8 @@ from typing import Sequence
 
 import numpy as np
 
-from magnified.route import with_route
-from magnified.scene import (FeatureKind, Frame, LaneType, MapFeature, ObjectType, RoadEdgeType, Roadgraph, Scene,
+from magnified.types.route import with_route
+from magnified.types.scene import (FeatureKind, Frame, LaneType, MapFeature, ObjectType, RoadEdgeType, Roadgraph, Scene,
                              TrafficLights, Tracks)
 
 NUM_STEPS = 91  # WOMD: 9.1 s at 10 Hz

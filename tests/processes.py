@@ -11,8 +11,8 @@ from pathlib import Path
 import psutil
 import pytest
 
-from magnified.checkpoint import latest_checkpoint
-from magnified.launch import child_env, free_port, loopback_args  # noqa: F401  (re-exported to tests)
+from magnified.io.checkpoint import latest_checkpoint
+from experiments.launch import child_env, free_port, loopback_args  # noqa: F401  (re-exported to tests)
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = str(ROOT / "configs" / "tiny.toml")

@@ -14,8 +14,8 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file
 
-from magnified.archive import archive_files, iter_archive
-from magnified.checkpoint import OPTIMIZER_META, checkpoint_dir, latest_checkpoint, read_state
+from magnified.io.archive import archive_files, iter_archive
+from magnified.io.checkpoint import OPTIMIZER_META, checkpoint_dir, latest_checkpoint, read_state
 from magnified.config import load_config
 from tests.processes import (ROOT, TINY, actor_children, env, finish, free_port, last_step, make_tiny_run, read_progress,
                              start_actors, start_learner, stop, wait_for)

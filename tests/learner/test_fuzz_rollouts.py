@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from magnified.rollout import (REJECT_REASONS, RolloutLimits, decode_from_key, encode_png,  # noqa: E402
+from magnified.io.rollout import (REJECT_REASONS, RolloutLimits, decode_from_key, encode_png,  # noqa: E402
                                example_rollout, messages)
 
 NUM_MESSAGES = 10_000
@@ -223,7 +223,7 @@ def tiny_target(vocab_size: int, run: str = "rlft") -> FuzzTarget:
 
 
 def builtin_vocab_size() -> int:
-    from magnified.tokenizer import BuiltinTokenizer
+    from magnified.inputs.tokenizer import BuiltinTokenizer
 
     return BuiltinTokenizer().vocab_size
 
@@ -294,8 +294,8 @@ class RssPeak:
 
 @pytest.mark.slow  # about a minute with its fixture
 def test_learner_rejects_and_counts_fuzz_while_an_actor_trains_it(tiny_run, tmp_path):
-    from magnified.checkpoint import latest_checkpoint, read_state
-    from magnified.tokenizer import load_tokenizer
+    from magnified.io.checkpoint import latest_checkpoint, read_state
+    from magnified.inputs.tokenizer import load_tokenizer
 
     root, init = tiny_run
     port, out = free_port(), tmp_path / "rlft"

@@ -3,11 +3,11 @@ import numpy as np
 import pytest
 import torch
 
-from learner.learner import RLFTLearner, frozen_copy, reset_value_head, rl_lr, rollouts_to_batch
+from magnified.rl.update import RLFTLearner, frozen_copy, reset_value_head, rl_lr, rollouts_to_batch
 from magnified.config import load_config
-from magnified.policy import build_policy
-from magnified.rollout import RolloutData
-from magnified.tokenizer import build_tokenizer
+from magnified.policy.base import build_policy
+from magnified.io.rollout import RolloutData
+from magnified.inputs.tokenizer import build_tokenizer
 
 
 @pytest.fixture(scope="module")

@@ -17,8 +17,8 @@ from pathlib import Path
 import pytest
 
 from magnified.config import load_config
-from magnified.launch import child_env, free_port
-from magnified.zenoh_session import zenoh_config
+from experiments.launch import child_env, free_port
+from magnified.transport.session import zenoh_config
 
 ROOT = Path(__file__).resolve().parents[2]
 RUN = "memtest"
@@ -28,8 +28,8 @@ RUN = "memtest"
 ACTOR = r"""
 import dataclasses, sys, time
 from magnified.config import load_config
-from magnified.rollout import encode_rollouts, example_rollout
-from magnified.transport import ActorEndpoint, open_session
+from magnified.io.rollout import encode_rollouts, example_rollout
+from magnified.transport.endpoints import ActorEndpoint, open_session
 port, actor_id, count = sys.argv[1], sys.argv[2], int(sys.argv[3])
 ep = [f"tcp/127.0.0.1:{port}"]
 cfg = dataclasses.replace(load_config(sys.argv[4]).transport, listen=ep, connect=ep)
@@ -61,8 +61,8 @@ def test_actor_sessions_do_not_send_through_shared_memory():
 
 @pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="reads /proc/self/maps (Linux)")
 def test_learner_maps_nothing_per_killed_actor():
-    from magnified.rollout import RolloutLimits
-    from magnified.transport import LearnerEndpoint, open_session
+    from magnified.io.rollout import RolloutLimits
+    from magnified.transport.endpoints import LearnerEndpoint, open_session
 
     port, per_actor, generations = free_port(), 20, 4
     with open_session(_transport(port), "learner") as session, \

@@ -9,8 +9,8 @@ import sys
 
 import pytest
 
-from magnified.archive import iter_archive
-from magnified.checkpoint import latest_checkpoint, read_state
+from magnified.io.archive import iter_archive
+from magnified.io.checkpoint import latest_checkpoint, read_state
 from tests.processes import (ROOT, actor_children, env, finish, free_port, make_tiny_run, start_actors,
                              start_learner, stop, wait_for)
 

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from safetensors.numpy import load_file
 
-from magnified.archive import iter_archive
-from magnified.checkpoint import latest_checkpoint, read_state
+from magnified.io.archive import iter_archive
+from magnified.io.checkpoint import latest_checkpoint, read_state
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = str(ROOT / "configs" / "tiny.toml")

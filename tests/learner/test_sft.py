@@ -14,12 +14,12 @@ from safetensors.torch import load_file
 
 from learner.__main__ import main as learner_main
 from learner.sft import SFTData, lr_at, train_sft
-from magnified.checkpoint import latest_checkpoint, load_checkpoint, read_state
+from magnified.io.checkpoint import latest_checkpoint, load_checkpoint, read_state
 from magnified.config import load_config
-from magnified.inputs import collate, make_example
-from magnified.policy import build_policy, sft_loss
-from magnified.tokenizer import build_tokenizer
-from sim.womd import SceneDataset
+from magnified.inputs.example import collate, make_example
+from magnified.policy.base import build_policy, sft_loss
+from magnified.inputs.tokenizer import build_tokenizer
+from sim.scenes.womd import SceneDataset
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = str(ROOT / "configs" / "tiny.toml")

@@ -11,9 +11,9 @@ import pytest
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.stream_reader import StreamReader
 
-from magnified.archive import (BEV_TOPIC, PLAN_TOPIC, ROLLOUTS_TOPIC, ArchiveError, ArchiveWriter, archive_files,
+from magnified.io.archive import (BEV_TOPIC, PLAN_TOPIC, ROLLOUTS_TOPIC, ArchiveError, ArchiveWriter, archive_files,
                                classes_from_schema, iter_archive, summarize)
-from magnified.rollout import example_rollout
+from magnified.io.rollout import example_rollout
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = {"rl": {"alpha": 0.1}, "transport": {"run": "demo"}}
@@ -164,7 +164,7 @@ def test_foxglove_channels_decode_with_their_schemas(tmp_path):
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "magnified.archive", "info", *args], cwd=ROOT,
+    return subprocess.run([sys.executable, "-m", "magnified.io.archive", "info", *args], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)
 
 

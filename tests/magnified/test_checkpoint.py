@@ -7,11 +7,11 @@ import pytest
 import torch
 from safetensors import safe_open
 
-from magnified.checkpoint import (CheckpointError, capture_rng, checkpoint_dir, latest_checkpoint, load_checkpoint,
+from magnified.io.checkpoint import (CheckpointError, capture_rng, checkpoint_dir, latest_checkpoint, load_checkpoint,
                                   load_optimizer_state, restore_rng, save_checkpoint)
 from magnified.config import load_config
-from magnified.policy import build_policy, sft_loss
-from magnified.tokenizer import BuiltinTokenizer, build_tokenizer
+from magnified.policy.base import build_policy, sft_loss
+from magnified.inputs.tokenizer import BuiltinTokenizer, build_tokenizer
 
 torch.set_num_threads(1)
 

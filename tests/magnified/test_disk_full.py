@@ -46,10 +46,10 @@ def make_room():
 
 def checkpoint():
     import torch
-    from magnified.checkpoint import CheckpointError, checkpoint_dir, latest_checkpoint, load_checkpoint, save_checkpoint
+    from magnified.io.checkpoint import CheckpointError, checkpoint_dir, latest_checkpoint, load_checkpoint, save_checkpoint
     from magnified.config import load_config
-    from magnified.policy import build_policy
-    from magnified.tokenizer import build_tokenizer
+    from magnified.policy.base import build_policy
+    from magnified.inputs.tokenizer import build_tokenizer
 
     cfg = load_config(os.environ["TINY"])
     tok = build_tokenizer(cfg.tokenizer)
@@ -76,8 +76,8 @@ def checkpoint():
 
 
 def archive():
-    from magnified.archive import ArchiveError, ArchiveWriter, iter_archive
-    from magnified.rollout import example_rollout
+    from magnified.io.archive import ArchiveError, ArchiveWriter, iter_archive
+    from magnified.io.rollout import example_rollout
 
     rollouts = (example_rollout(i, actor_id="a", policy_version=i, num_agents=3) for i in range(10**6))
     w = ArchiveWriter(run, {"rl": {}}, max_bytes=60_000, chunk_size=4096)

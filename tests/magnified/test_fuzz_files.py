@@ -73,8 +73,8 @@ def no_unpickling():
 @functools.cache
 def clean_archive() -> tuple[bytes, tuple[str, ...]]:
     """(bytes of a real archive file written by ArchiveWriter with several chunks, scene ids in order)."""
-    from magnified.archive import ArchiveWriter
-    from magnified.rollout import example_rollout
+    from magnified.io.archive import ArchiveWriter
+    from magnified.io.rollout import example_rollout
 
     rollouts = [example_rollout(i, raster_px=64, num_agents=2) for i in range(8)]
     with tempfile.TemporaryDirectory() as tmp:
@@ -112,7 +112,7 @@ def _write(tmp_path_factory, name: str, data: bytes) -> Path:
 @FUZZ
 @given(data=st.deferred(lambda: mutated(clean_archive()[0]) | huge_mcap_length(clean_archive()[0])))
 def test_mutated_archives_read_a_valid_prefix_or_raise_archive_error(tmp_path_factory, data):
-    from magnified.archive import ArchiveError, iter_archive, summarize
+    from magnified.io.archive import ArchiveError, iter_archive, summarize
 
     _, scene_ids = clean_archive()
     path = _write(tmp_path_factory, "rollouts-0000.mcap", data)
@@ -131,7 +131,7 @@ def test_mutated_archives_read_a_valid_prefix_or_raise_archive_error(tmp_path_fa
 
 def test_archive_cut_at_every_chunk_boundary_keeps_the_chunks_before_it(tmp_path):
     """The control for the property above: truncation keeps a non-empty valid prefix once a chunk is whole."""
-    from magnified.archive import iter_archive
+    from magnified.io.archive import iter_archive
 
     data, scene_ids = clean_archive()
     lengths = set()
@@ -150,10 +150,10 @@ def test_archive_cut_at_every_chunk_boundary_keeps_the_chunks_before_it(tmp_path
 @functools.cache
 def clean_checkpoint() -> dict[str, bytes]:
     """{file name: bytes} of a real tiny checkpoint with optimizer state."""
-    from magnified.checkpoint import save_checkpoint
+    from magnified.io.checkpoint import save_checkpoint
     from magnified.config import load_config
-    from magnified.policy import build_policy
-    from magnified.tokenizer import build_tokenizer
+    from magnified.policy.base import build_policy
+    from magnified.inputs.tokenizer import build_tokenizer
 
     cfg = load_config(ROOT / "configs" / "tiny.toml", ["model.d_model=16"])
     tokenizer = build_tokenizer(cfg.tokenizer)
@@ -180,7 +180,7 @@ def damaged_checkpoint(draw) -> tuple[str, bytes]:
 
 
 def _load_all(d: Path) -> None:
-    from magnified.checkpoint import load_checkpoint, load_optimizer_state
+    from magnified.io.checkpoint import load_checkpoint, load_optimizer_state
 
     policy, _, _, state = load_checkpoint(d, device="cpu")
     assert isinstance(state, dict)
@@ -191,7 +191,7 @@ def _load_all(d: Path) -> None:
 @FUZZ
 @given(damage=damaged_checkpoint())
 def test_mutated_checkpoints_load_or_raise_checkpoint_error_naming_the_file(tmp_path_factory, damage):
-    from magnified.checkpoint import CheckpointError
+    from magnified.io.checkpoint import CheckpointError
 
     name, data = damage
     d = tmp_path_factory.mktemp("ckpt") / "step_0000001"
@@ -208,7 +208,7 @@ def test_mutated_checkpoints_load_or_raise_checkpoint_error_naming_the_file(tmp_
 
 def test_the_clean_checkpoint_loads_and_a_pickle_is_refused(tmp_path):
     """The controls: unmutated it loads; a torch.save pickle in place of the weights is refused, not unpickled."""
-    from magnified.checkpoint import CheckpointError
+    from magnified.io.checkpoint import CheckpointError
 
     d = tmp_path / "step_0000001"
     d.mkdir()
@@ -228,9 +228,9 @@ def test_the_clean_checkpoint_loads_and_a_pickle_is_refused(tmp_path):
 def clean_blob() -> bytes:
     """A real pack_weights blob of a tiny policy."""
     from magnified.config import load_config
-    from magnified.policy import build_policy
-    from magnified.tokenizer import build_tokenizer
-    from magnified.weights import pack_weights
+    from magnified.policy.base import build_policy
+    from magnified.inputs.tokenizer import build_tokenizer
+    from magnified.io.weights import pack_weights
 
     cfg = load_config(ROOT / "configs" / "tiny.toml", ["model.d_model=16"])
     tokenizer = build_tokenizer(cfg.tokenizer)
@@ -242,8 +242,8 @@ def clean_blob() -> bytes:
 @FUZZ
 @given(blob=st.deferred(lambda: mutated(clean_blob()) | huge_safetensors_length(clean_blob())))
 def test_mutated_weight_blobs_load_or_raise_weights_refused(blob):
-    from magnified.weights import policy_from_weights, unpack_weights
-    from magnified.weights_integrity import WeightsRefused, safetensors_header
+    from magnified.io.weights import policy_from_weights, unpack_weights
+    from magnified.io.weights_integrity import WeightsRefused, safetensors_header
 
     with no_unpickling():
         try:
@@ -261,7 +261,7 @@ def test_mutated_weight_blobs_load_or_raise_weights_refused(blob):
 
 def test_weights_header_nesting_bomb_is_refused():
     """A header of deeply nested JSON must be refused, not blow the interpreter's recursion limit."""
-    from magnified.weights_integrity import WeightsRefused, safetensors_header
+    from magnified.io.weights_integrity import WeightsRefused, safetensors_header
 
     header = b"[" * 200_000 + b"]" * 200_000
     with pytest.raises(WeightsRefused):

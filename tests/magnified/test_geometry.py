@@ -1,10 +1,10 @@
-"""Tests for magnified.geometry: boxes, separating-axis overlap and signed edge distance against shapely."""
+"""Tests for magnified.metrics.geometry: boxes, separating-axis overlap and signed edge distance against shapely."""
 import numpy as np
 import pytest
 import shapely
 
-from magnified import geometry
-from magnified.geometry import (EdgeIndex, box_corners, box_frames, boxes_overlap, frame_rows, frames_overlap,
+from magnified.metrics import geometry
+from magnified.metrics.geometry import (EdgeIndex, box_corners, box_frames, boxes_overlap, frame_rows, frames_overlap,
                                 overlapping_pairs, plan_headings, signed_distance_to_edges)
 from tests.fixtures import convex_polygon, ring_segments
 

@@ -8,10 +8,10 @@ import pytest
 import torch
 
 from magnified.config import load_config
-from magnified.grammar import MASKED_LOGIT, PlanGrammar
-from magnified.policy import build_policy
-from magnified.tokenizer import build_tokenizer
-from magnified.trajectory_text import decode_plan, encode_plan
+from magnified.inputs.grammar import MASKED_LOGIT, PlanGrammar
+from magnified.policy.base import build_policy
+from magnified.inputs.tokenizer import build_tokenizer
+from magnified.inputs.codec import decode_plan, encode_plan
 
 
 @pytest.fixture(scope="module")
@@ -148,7 +148,7 @@ def test_integer_values_read_each_token_as_the_number_it_leads_to(tok):
 
 
 def test_median_token_takes_the_weighted_median_not_the_mode():
-    from magnified.policy import median_token
+    from magnified.policy.base import median_token
 
     nan = float("nan")
     values = torch.tensor([[nan, 10.0, 11.0, 12.0, 13.0, 14.0]] * 3)

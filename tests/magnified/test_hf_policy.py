@@ -6,10 +6,10 @@ import torch
 
 transformers = pytest.importorskip("transformers")
 
-from magnified.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
+from magnified.io.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
 from magnified.config import load_config  # noqa: E402
-from magnified.hf_policy import HFPolicy  # noqa: E402
-from magnified.tokenizer import build_tokenizer  # noqa: E402
+from magnified.policy.hf import HFPolicy  # noqa: E402
+from magnified.inputs.tokenizer import build_tokenizer  # noqa: E402
 
 torch.set_num_threads(1)
 
@@ -98,6 +98,6 @@ def test_checkpoint_round_trip(setup, tmp_path):
 
 def test_needs_a_model_path(setup):
     cfg, tok, _, _ = setup
-    from magnified.policy import build_policy
+    from magnified.policy.base import build_policy
     with pytest.raises(ValueError, match="hf_model_path"):
         build_policy(dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, hf_model_path="")), tok)

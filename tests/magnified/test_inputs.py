@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 
 from magnified.config import Config, load_config
-from magnified.inputs import collate, fill_invalid, make_example
-from magnified.prompt import build_prompt
-from magnified.raster import render
-from magnified.tokenizer import BuiltinTokenizer, HFTokenizer
-from magnified.trajectory_text import decode_plan
+from magnified.inputs.example import collate, fill_invalid, make_example
+from magnified.inputs.prompt import build_prompt
+from magnified.inputs.raster import render
+from magnified.inputs.tokenizer import BuiltinTokenizer, HFTokenizer
+from magnified.inputs.codec import decode_plan
 from tests.fixtures import AgentSpec, straight_road_scene
 from tests.magnified.test_tokenizer import train_hf_tokenizer
 

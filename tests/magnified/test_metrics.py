@@ -1,17 +1,17 @@
-"""Tests for magnified.metrics: shapely cross-checks, fixture scenes with known answers, ADE/FDE, aggregates."""
+"""Tests for magnified.metrics.planning: shapely cross-checks, fixture scenes with known answers, ADE/FDE, aggregates."""
 import dataclasses
 
 import numpy as np
 import pytest
 import shapely
 
-from magnified import metrics
-from magnified.geometry import EdgeIndex, box_corners, plan_headings
-from magnified.metrics import (METRIC_KEYS, Masked, ade_fde, aggregate, kinematic_flags, kinematic_infeasibility,
+from magnified.metrics import planning as metrics
+from magnified.metrics.geometry import EdgeIndex, box_corners, plan_headings
+from magnified.metrics.planning import (METRIC_KEYS, Masked, ade_fde, aggregate, kinematic_flags, kinematic_infeasibility,
                                offroad,
                                overlap_counts, road_edge_index, route_progress, scene_metrics, score_plans,
                                score_plans_against)
-from magnified.scene import FeatureKind, Roadgraph
+from magnified.types.scene import FeatureKind, Roadgraph
 from tests.fixtures import (DT, EGO_LENGTH, EGO_WIDTH, constant_velocity_plan, convex_polygon, ring_segments,
                             lead_braking_scene, logged_plan, scene_offroad_at, scene_with_overlap_at,
                             straight_road_scene)
@@ -292,7 +292,7 @@ def test_masked_unpacks():
 
 
 def test_logged_sdc_is_clear_in_every_synthetic_scene():
-    from sim.synthetic import generate_scenes
+    from sim.scenes.synthetic.generate import generate_scenes
 
     for scene in generate_scenes(num_scenes=24, seed=0):
         ego = scene.in_ego_frame()

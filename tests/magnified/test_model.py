@@ -5,9 +5,9 @@ import pytest
 import torch
 
 from magnified.config import load_config
-from magnified.model import BuiltinPolicy
-from magnified.policy import SampleOutput, build_policy, finish_sample, sft_loss
-from magnified.tokenizer import build_tokenizer
+from magnified.policy.builtin import BuiltinPolicy
+from magnified.policy.base import SampleOutput, build_policy, finish_sample, sft_loss
+from magnified.inputs.tokenizer import build_tokenizer
 
 torch.set_num_threads(1)
 

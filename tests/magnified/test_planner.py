@@ -9,11 +9,11 @@ import pytest
 import torch
 
 from magnified.config import load_config
-from magnified.planner import ModelPlanner
-from magnified.rewards import Reward
-from magnified.scoring import score_plan
-from magnified.tokenizer import build_tokenizer
-from magnified.trajectory_text import encode_plan
+from magnified.policy.planner import ModelPlanner
+from magnified.rl.rewards import Reward
+from magnified.rl.scoring import score_plan
+from magnified.inputs.tokenizer import build_tokenizer
+from magnified.inputs.codec import encode_plan
 from tests.fixtures import straight_road_scene
 
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from magnified.config import PromptConfig, load_config
-from magnified.prompt import (COMMANDS, PROMPT_STYLES, PromptStyle, build_prompt, high_level_command,
+from magnified.inputs.prompt import (COMMANDS, PROMPT_STYLES, PromptStyle, build_prompt, high_level_command,
                               prompt_content, register_prompt_style)
-from magnified.tokenizer import BuiltinTokenizer
+from magnified.inputs.tokenizer import BuiltinTokenizer
 from tests.fixtures import DT, AgentSpec, straight_road_scene
 
 TIMES = (np.arange(91) - 10) * DT  # [s], 0 at t0

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from magnified.config import RasterConfig
-from magnified.raster import BOX_VALUE, CROSSWALK_VALUE, ROAD_VALUES, PixelMap, render, render_batch
-from magnified.scene import FeatureKind, MapFeature, Roadgraph
+from magnified.inputs.raster import BOX_VALUE, CROSSWALK_VALUE, ROAD_VALUES, PixelMap, render, render_batch
+from magnified.types.scene import FeatureKind, MapFeature, Roadgraph
 from tests.fixtures import AgentSpec, straight_road_scene
 
 CFG = RasterConfig(raster_px=128, meters_per_px=0.5, history_steps=10)

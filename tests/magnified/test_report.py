@@ -1,7 +1,7 @@
 """The demo report: its header (decoding, re-plan period, time), tables, RLFT-vs-SFT lines and plots."""
 from __future__ import annotations
 
-from magnified.report import decoding, replan_period
+from experiments.report import decoding, replan_period
 
 
 def test_decoding_reads_the_evaluation_config():
@@ -28,7 +28,7 @@ def _metrics(ade, overlap, offroad, closed_overlap):
 def test_demo_report_renders_tables_changes_and_plots(tmp_path):
     import json
 
-    from magnified.report import demo_report
+    from experiments.report import demo_report
 
     for name, m in {"constant_velocity": _metrics(9.0, 0.47, 0.18, 0.47), "sft": _metrics(2.0, 0.12, 0.10, 0.30),
                     "rlft": _metrics(2.1, 0.09, 0.08, 0.30)}.items():

@@ -1,4 +1,4 @@
-"""python -m magnified.reproduce: the experiment grid as real commands, resumable, and its report."""
+"""python -m experiments.reproduce: the experiment grid as real commands, resumable, and its report."""
 from __future__ import annotations
 
 import json
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from magnified import reproduce, reproduce_report
+from experiments import grid_report as reproduce_report, reproduce
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = str(ROOT / "configs" / "tiny.toml")
@@ -186,7 +186,7 @@ def test_report_sets_rlft_beside_the_no_reward_control(tmp_path):
 
 def test_the_no_reward_cell_zeroes_every_reward():
     from magnified.config import load_config
-    from magnified.rewards import Reward
+    from magnified.rl.rewards import Reward
 
     cfg = load_config(None, list(reproduce.RLFT_VARIANTS[reproduce.NO_REWARD]))
     assert cfg.reward.scale == 0.0 and Reward(cfg.reward).weights == {} and Reward(cfg.reward).parse_failure_penalty == 0

@@ -1,10 +1,10 @@
-"""Tests for magnified.rewards: named terms, 10 Hz to waypoint windows, and token placement."""
+"""Tests for magnified.rl.rewards: named terms, 10 Hz to waypoint windows, and token placement."""
 import numpy as np
 import pytest
 
 from magnified.config import RewardConfig
-from magnified.metrics import score_plans
-from magnified.rewards import (TERMS, Reward, RewardError, WaypointCosts, per_waypoint, register_term, token_rewards,
+from magnified.metrics.planning import score_plans
+from magnified.rl.rewards import (TERMS, Reward, RewardError, WaypointCosts, per_waypoint, register_term, token_rewards,
                                waypoint_costs)
 from tests.fixtures import constant_velocity_plan, lead_braking_scene, logged_plan, scene_offroad_at, scene_with_overlap_at
 

@@ -4,7 +4,7 @@ import math
 import pytest
 import torch
 
-from magnified.rl import kl_to_reference, normalise, rewards_to_go, rl_loss, sequence_level
+from magnified.rl.loss import kl_to_reference, normalise, rewards_to_go, rl_loss, sequence_level
 
 
 def test_rewards_to_go_by_hand():

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from magnified.rollout import (REJECT_REASONS, SCHEMA_VERSION, RolloutData, decode_rollouts, encode_png,
+from magnified.io.rollout import (REJECT_REASONS, SCHEMA_VERSION, RolloutData, decode_rollouts, encode_png,
                                encode_rollouts, example_rollout, messages, png_size)
 
 VOCAB = 512

@@ -9,8 +9,8 @@ from hypothesis import strategies as st
 from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
 
 from magnified.config import TokenizerConfig
-from magnified.tokenizer import (BuiltinTokenizer, HFTokenizer, TokenizerError, build_tokenizer, load_tokenizer)
-from magnified.trajectory_text import encode_plan
+from magnified.inputs.tokenizer import (BuiltinTokenizer, HFTokenizer, TokenizerError, build_tokenizer, load_tokenizer)
+from magnified.inputs.codec import encode_plan
 
 
 def random_plans(n: int, seed: int = 0, num_waypoints: int = 16) -> list[str]:

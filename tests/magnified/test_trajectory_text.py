@@ -6,8 +6,8 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from magnified.config import TrajectoryConfig
-from magnified.tokenizer import BuiltinTokenizer, HFTokenizer
-from magnified.trajectory_text import (STATUSES, align_tokens, decode_plan, encode_plan, future_waypoints,
+from magnified.inputs.tokenizer import BuiltinTokenizer, HFTokenizer
+from magnified.inputs.codec import (STATUSES, align_tokens, decode_plan, encode_plan, future_waypoints,
                                        upsample)
 from tests.fixtures import straight_road_scene
 from tests.magnified.test_tokenizer import train_hf_tokenizer
@@ -193,7 +193,7 @@ def test_future_waypoints_in_ego_frame():
 
 
 def test_check_plausible_cuts_a_plan_at_its_first_impossible_jump():
-    from magnified.trajectory_text import check_plausible
+    from magnified.inputs.codec import check_plausible
 
     text = "1.00, 0.00 and 2.00, 0.00 and 1500.00, 3.00 and 3.00, 0.00"
     decoded = check_plausible(decode_plan(text, 4), max_step_m=30.0)

@@ -34,7 +34,7 @@ VOCAB = 512
 
 @dataclasses.dataclass(frozen=True)
 class SecureTransportConfig(TransportConfig):
-    """TransportConfig plus the access-control fields magnified.transport reads when present."""
+    """TransportConfig plus the access-control fields magnified.transport.endpoints reads when present."""
 
     learner_user: str = "learner"
     actor_users: list = dataclasses.field(default_factory=list)
@@ -61,8 +61,8 @@ def make_weights(mb: float, version: int) -> bytes:
 def _learner(session, run, cmd):
     import dataclasses
 
-    from magnified.rollout import RolloutLimits, example_rollout
-    from magnified.transport import LearnerEndpoint
+    from magnified.io.rollout import RolloutLimits, example_rollout
+    from magnified.transport.endpoints import LearnerEndpoint
 
     with LearnerEndpoint(session, run, RolloutLimits(vocab_size=VOCAB, max_raster_px=128), queue_size=64) as ep:
         yield {"ready": True}
@@ -87,8 +87,8 @@ def _learner(session, run, cmd):
 
 
 def _actor(session, run, cmd, actor_id):
-    from magnified.rollout import example_rollout
-    from magnified.transport import ActorEndpoint, WeightsRefused, find_learner_runs, resolve_run
+    from magnified.io.rollout import example_rollout
+    from magnified.transport.endpoints import ActorEndpoint, WeightsRefused, find_learner_runs, resolve_run
 
     with ActorEndpoint(session, run, actor_id) as ep:
         yield {"ready": True}
@@ -122,7 +122,7 @@ def _actor(session, run, cmd, actor_id):
 
 def _rogue(session, run, cmd):
     """A fake learner: its liveliness token and a weights queryable serving whatever it is told to."""
-    from magnified.transport import learner_key, weights_info, weights_key
+    from magnified.transport.endpoints import learner_key, weights_info, weights_key
 
     served = {}
 
@@ -153,7 +153,7 @@ def _router(cmd):
 def worker_main(argv: list[str]) -> None:
     import logging
 
-    from magnified.transport import open_session
+    from magnified.transport.endpoints import open_session
 
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(process)d %(name)s %(message)s")
     role, ports, run = argv[0], [int(p) for p in argv[1].split(",")], argv[2]
@@ -324,7 +324,7 @@ def test_malformed_messages_are_counted_while_good_ones_arrive(workers):
 
     from collections import Counter
 
-    from magnified.rollout import decode_rollouts, encode_rollouts, example_rollout
+    from magnified.io.rollout import decode_rollouts, encode_rollouts, example_rollout
 
     port = free_port()
     learner = workers("learner", port, "fuzz")
@@ -492,7 +492,7 @@ def test_router_access_control_only_lets_actors_publish_and_the_learner_serve(wo
 
 
 def test_session_config_is_checked():
-    from magnified.transport import TransportError, zenoh_config
+    from magnified.transport.endpoints import TransportError, zenoh_config
 
     cfg = zenoh_config(transport_config(7447), "actor")
     assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
@@ -509,12 +509,12 @@ def test_session_config_is_checked():
     with pytest.raises(TransportError, match="together"):
         zenoh_config(transport_config(7447, user="actor"), "actor")
     with pytest.raises(ValueError, match="run"):
-        from magnified.transport import check_name
+        from magnified.transport.endpoints import check_name
         check_name("a/b", "run")
 
 
 def test_safetensors_check_refuses_everything_else():
-    from magnified.transport import WeightsRefused, safetensors_header, verify_weights, weights_info
+    from magnified.transport.endpoints import WeightsRefused, safetensors_header, verify_weights, weights_info
 
     blob = make_weights(0.01, 2)
     assert safetensors_header(blob)["__metadata__"]["policy_version"] == "2"

@@ -5,9 +5,9 @@ import pytest
 import torch
 
 from magnified.config import load_config
-from magnified.policy import build_policy
-from magnified.tokenizer import build_tokenizer
-from magnified.weights import WeightsRefused, pack_weights, policy_from_weights, read_metadata
+from magnified.policy.base import build_policy
+from magnified.inputs.tokenizer import build_tokenizer
+from magnified.io.weights import WeightsRefused, pack_weights, policy_from_weights, read_metadata
 
 
 def test_pack_then_rebuild_gives_identical_outputs():

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from magnified.geometry import box_corners, boxes_overlap
+from magnified.metrics.geometry import box_corners, boxes_overlap
 from sim import simulator
 from sim.agents import IDM_MIN_GAP, idm_accel, idm_init
 from tests.fixtures import EGO_LENGTH, AgentSpec, braking_profile, straight_road_scene

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from magnified.config import load_config
-from sim.closed_loop import EvalSettings, evaluate_batch, summarize
-from sim.closed_loop_highway import evaluate_highway
-from sim.policies import make_planner
+from sim.eval.closed_loop import EvalSettings, evaluate_batch, summarize
+from sim.eval.highway_live import evaluate_highway
+from sim.eval.baselines import make_planner
 from tests.fixtures import EGO_LENGTH, AgentSpec, lead_braking_scene, scene_offroad_at, straight_road_scene
 
 CFG = load_config()
@@ -25,7 +25,7 @@ def _scenes():
                             scenario_id="traffic"),
     ]
     try:
-        from sim.synthetic import generate_scenes
+        from sim.scenes.synthetic.generate import generate_scenes
     except ImportError:
         return scenes
     return scenes + list(generate_scenes(4, seed=1))  # index 1 has a tight low-speed curve

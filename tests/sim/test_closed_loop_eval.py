@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from sim import closed_loop_eval
-from sim.womd import write_scenes
+from sim.scenes.womd import write_scenes
 from tests.fixtures import AgentSpec, lead_braking_scene, scene_offroad_at, straight_road_scene
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -54,7 +54,7 @@ def test_cli_subprocess_writes_a_playable_mp4_and_a_foxglove_mcap(scenes_dir, tm
     import imageio.v2 as imageio
     from mcap.reader import make_reader
 
-    from magnified.archive import classes_from_schema
+    from magnified.io.archive import classes_from_schema
 
     out = tmp_path / "eval"
     env = dict(os.environ, OMP_NUM_THREADS="1", MPLBACKEND="Agg")
@@ -92,10 +92,10 @@ def test_unknown_policy_is_a_clear_error(scenes_dir, tmp_path, capsys):
 
 def test_checkpoint_policy_evaluates_end_to_end(scenes_dir, tmp_path):
     torch = pytest.importorskip("torch")
-    from magnified.checkpoint import checkpoint_dir, save_checkpoint
+    from magnified.io.checkpoint import checkpoint_dir, save_checkpoint
     from magnified.config import load_config
-    from magnified.policy import build_policy
-    from magnified.tokenizer import build_tokenizer
+    from magnified.policy.base import build_policy
+    from magnified.inputs.tokenizer import build_tokenizer
 
     torch.set_num_threads(1)
     cfg = load_config(ROOT / "configs" / "tiny.toml")

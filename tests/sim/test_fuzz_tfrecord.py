@@ -13,9 +13,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from sim.synthetic import generate_scenes
-from sim.tfrecord import BadRecords, TFRecordError, iter_records, masked_crc32c, write_records
-from sim.womd import SceneDataset, ScenarioDecodeError, encode_scene, iter_scenes
+from sim.scenes.synthetic.generate import generate_scenes
+from sim.scenes.tfrecord import BadRecords, TFRecordError, iter_records, masked_crc32c, write_records
+from sim.scenes.womd import SceneDataset, ScenarioDecodeError, encode_scene, iter_scenes
 from tests.magnified.test_fuzz_files import mutated
 from tests.sim.test_womd import random_scene
 
@@ -107,7 +107,7 @@ def small_scenario() -> bytes:
     """A Scenario record of 11 steps and 3 tracks (so each example decodes fast)."""
     import numpy as np
 
-    from sim.womd import decode_scene
+    from sim.scenes.womd import decode_scene
 
     data = encode_scene(random_scene(np.random.default_rng(0), num_tracks=3, num_steps=11, scenario_id="small"))
     decode_scene(data)  # the control: unmutated, it decodes

@@ -3,10 +3,10 @@ import numpy as np
 import pytest
 from highway_env.vehicle.behavior import IDMVehicle
 
-from magnified.scene import FeatureKind, LaneType
-from magnified.trajectory_text import upsample
-from sim.highway import HighwayAdapter, flip, lane_xy, make_env, record_episode, record_scenes
-from sim.womd import decode_scene, encode_scene
+from magnified.types.scene import FeatureKind, LaneType
+from magnified.inputs.codec import upsample
+from sim.scenes.highway.adapter import HighwayAdapter, flip, lane_xy, make_env, record_episode, record_scenes
+from sim.scenes.womd import decode_scene, encode_scene
 
 ENVS = ["highway-v0", "merge-v0", "roundabout-v0", "intersection-v0"]
 SMALL = {"vehicles_count": 6}  # highway-v0's traffic; the other envs place their own few vehicles

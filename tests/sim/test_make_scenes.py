@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from sim.make_scenes import SCENE_SOURCES, main, shard_paths
-from sim.womd import iter_scenes
+from sim.scenes.womd import iter_scenes
 
 ROOT = Path(__file__).resolve().parents[2]
 

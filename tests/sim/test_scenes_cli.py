@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim.womd import SceneDataset, write_scenes
+from sim.scenes.womd import SceneDataset, write_scenes
 from test_womd import random_scene
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -79,8 +79,8 @@ def test_help_on_every_command():
 
 
 def test_render_and_prompt_match_the_library(shards, tmp_path):
-    raster = pytest.importorskip("magnified.raster")
-    prompt = pytest.importorskip("magnified.prompt")
+    raster = pytest.importorskip("magnified.inputs.raster")
+    prompt = pytest.importorskip("magnified.inputs.prompt")
     import cv2
 
     from magnified.config import load_config

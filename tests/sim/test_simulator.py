@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from magnified.config import load_config
-from magnified.prompt import build_prompt
-from magnified.raster import render
+from magnified.inputs.prompt import build_prompt
+from magnified.inputs.raster import render
 from sim import simulator
 from sim.simulator import SimulationError
 from tests.fixtures import AgentSpec, straight_road_scene

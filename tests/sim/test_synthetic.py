@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import shapely
 
-from magnified.scene import FeatureKind, ObjectType, Scene
-from sim.synthetic import (LAYOUTS, SDC_CLEARANCE_M, SDC_EDGE_MARGIN_M, generate_scene, generate_scenes, layout_of,
+from magnified.types.scene import FeatureKind, ObjectType, Scene
+from sim.scenes.synthetic.generate import (LAYOUTS, SDC_CLEARANCE_M, SDC_EDGE_MARGIN_M, generate_scene, generate_scenes, layout_of,
                            register_layout)
-from sim.womd import decode_scene, encode_scene
+from sim.scenes.womd import decode_scene, encode_scene
 
 NUM_CHECKED = 40  # scenes checked against shapely (10 of each layout)
 
@@ -24,7 +24,7 @@ def checked_scenes() -> tuple[Scene, ...]:
 
 
 def shapely_boxes(x, y, heading, length, width) -> np.ndarray:
-    """shapely Polygons (N,) of oriented boxes, built from the box's own axes (not magnified.geometry)."""
+    """shapely Polygons (N,) of oriented boxes, built from the box's own axes (not magnified.metrics.geometry)."""
     c, s = np.cos(heading), np.sin(heading)
     fwd = np.stack([c, s], -1) * (np.asarray(length)[..., None] / 2)
     left = np.stack([-s, c], -1) * (np.asarray(width)[..., None] / 2)

@@ -6,8 +6,8 @@ import struct
 import numpy as np
 import pytest
 
-from sim import tfrecord
-from sim.tfrecord import (BadRecords, TFRecordError, TFRecordWriter, crc32c, crc32c_python, encode_record,
+from sim.scenes import tfrecord
+from sim.scenes.tfrecord import (BadRecords, TFRecordError, TFRecordWriter, crc32c, crc32c_python, encode_record,
                           index_records, iter_records, mask_crc, masked_crc32c, read_record, write_records)
 
 RECORDS = [b"first", b"", bytes(range(256)) * 40, b"last record"]

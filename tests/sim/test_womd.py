@@ -8,11 +8,11 @@ import struct
 import numpy as np
 import pytest
 
-from magnified.route import build_route
-from magnified.scene import (FeatureKind, Frame, MapFeature, Roadgraph, Scene, SceneError, Tracks,
+from magnified.types.route import build_route
+from magnified.types.scene import (FeatureKind, Frame, MapFeature, Roadgraph, Scene, SceneError, Tracks,
                              TrafficLights)
-from sim.tfrecord import TFRecordError, write_records
-from sim.womd import (BadRecords, SceneDataset, ScenarioDecodeError, decode_scene, encode_scene,
+from sim.scenes.tfrecord import TFRecordError, write_records
+from sim.scenes.womd import (BadRecords, SceneDataset, ScenarioDecodeError, decode_scene, encode_scene,
                       iter_scenes, messages, resolve_paths, scene_to_proto, write_scenes)
 
 
@@ -25,7 +25,7 @@ def _poly(rng, n: int) -> np.ndarray:
 
 def random_scene(rng: np.random.Generator, num_tracks: int = 6, num_steps: int = 91,
                  scenario_id: str = "scene", num_lanes: int = 4, num_lights: int = 3) -> Scene:
-    """A scene with every Scene field set to random values in the dtypes of magnified/scene.py."""
+    """A scene with every Scene field set to random values in the dtypes of magnified/types/scene.py."""
     a, t = num_tracks, num_steps
     current = min(10, t - 1)
     f32 = lambda lo, hi: rng.uniform(lo, hi, (a, t)).astype(np.float32)  # noqa: E731

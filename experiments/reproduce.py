@@ -1,0 +1,329 @@
+"""`python -m experiments.reproduce`: the paper's experiments at the embedded scale, over several seeds.
+
+The grid (each cell once per seed):
+  SFT          sft (the default), blackout (black images), no_route (prompt without the route)
+  RLFT         from each seed's default SFT: w_o in {0, 0.25, 0.5, 0.75, 1}, alpha in {0, 0.1, 0.3, 0.5, 0.7},
+               token- vs sequence-level reward (w_o = 0.5, alpha = 0.7, token is the shared default cell),
+               and the no-reward control (the default cell with reward.scale = 0)
+  evaluation   every run on the eval split, open loop (one plan per scene, `--replan-every` = horizon);
+               constant velocity, SFT and default RLFT also closed loop (re-plan every eval.replan_every)
+
+Every step is a real command (`python -m learner ...`, `python -m sim.closed_loop_eval ...`), run in
+its own process and logged to runs/reproduce/logs/. RLFT runs as the demo does, `python -m learner` with
+`python -m actors --n 2` as real processes over Zenoh (each cell on its own loopback port), so the grid
+measures the system users run; `--rlft-mode serial` runs it on-policy in the learner process instead
+(deterministic per seed, but it trains on lag-0 rollouts only and moves the policy less in the same
+steps: README, What we learned). The run is resumable: a
+finished step (its DONE marker) is skipped, an interrupted training run resumes from its newest
+checkpoint. It uses a GPU when present, since every command picks CUDA where it exists. At the end it
+writes runs/reproduce/report.md (imitation, planning and ablation tables, mean ± std over seeds),
+results.json, and the w_o trade-off plot.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+SFT_VARIANTS: dict[str, tuple[str, ...]] = {
+    "sft": (),
+    "blackout": ("raster.blackout=true",),
+    "no_route": ("prompt.use_route=false",),
+}
+SFT_LABELS = {"sft": "SFT", "blackout": "SFT, blackout images", "no_route": "SFT, without route"}
+DEFAULT_RLFT = "w_o=0.5"
+NO_REWARD = "no_reward"
+RLFT_VARIANTS: dict[str, tuple[str, ...]] = {
+    "w_o=0": ("reward.w_o=0.0",),
+    "w_o=0.25": ("reward.w_o=0.25",),
+    DEFAULT_RLFT: ("reward.w_o=0.5",),
+    "w_o=0.75": ("reward.w_o=0.75",),
+    "w_o=1": ("reward.w_o=1.0",),
+    "alpha=0": ("rl.alpha=0.0",),
+    "alpha=0.1": ("rl.alpha=0.1",),
+    "alpha=0.3": ("rl.alpha=0.3",),
+    "alpha=0.5": ("rl.alpha=0.5",),
+    # Sequence level puts the summed cost on the last token; it needs gamma = 1 (the default) to reach the others.
+    "sequence": ("reward.level=sequence", "rl.gamma=1.0"),
+    # The control: the default cell's 40 updates with every reward 0. What it changes against SFT is what the
+    # update does with no signal (the fresh value head's errors, whitened, and the sampling noise).
+    NO_REWARD: ("reward.scale=0.0",),
+}
+DEFAULT_ALPHA = "0.7"  # configs/default.toml's rl.alpha: the DEFAULT_RLFT cell is the alpha sweep's 0.7
+W_O_SWEEP = ("w_o=0", "w_o=0.25", DEFAULT_RLFT, "w_o=0.75", "w_o=1")
+ALPHA_SWEEP = ("alpha=0", "alpha=0.1", "alpha=0.3", "alpha=0.5", DEFAULT_RLFT)
+LEVEL_SWEEP = (DEFAULT_RLFT, "sequence")
+ABLATION_COLUMNS = (("ade_8s", "ADE@8s [m]"), ("overlap_rate", "Overlap Rate"), ("offroad_rate", "Off-Road Rate"),
+                    ("route_progress", "Route Progress"), ("parse_failure_rate", "Parse failures"))
+OPEN_LOOP_K = 80  # re-plan period = the 8 s horizon at 10 Hz: the t0 plan is executed, i.e. open loop
+
+
+@dataclasses.dataclass
+class Step:
+    """One command of the grid. `out` is its directory; `done` marks it finished; `needs` are step names."""
+
+    name: str
+    argv: list[str]
+    out: Path
+    needs: tuple[str, ...] = ()
+    resumable: bool = False
+    companion: list[str] | None = None  # a command that runs beside argv (the actors of a distributed RLFT)
+    actors: int = 0  # actor processes the companion starts; recorded in DONE for the report
+
+    @property
+    def done(self) -> Path:
+        return self.out / "DONE"
+
+
+def sft_dir(root: Path, variant: str, seed: int) -> Path:
+    return root / "sft" / f"{variant}_s{seed}"
+
+
+def rlft_dir(root: Path, variant: str, seed: int) -> Path:
+    return root / "rlft" / f"{variant.replace('=', '')}_s{seed}"
+
+
+def eval_dir(root: Path, name: str, seed: int | None, loop: str) -> Path:
+    tag = name.replace("=", "").replace("/", "_")
+    return root / "eval" / loop / (tag if seed is None else f"{tag}_s{seed}")
+
+
+def final_checkpoint(run: Path) -> Path:
+    """The newest checkpoint of a finished run (the run's last step)."""
+    from magnified.io.checkpoint import latest_checkpoint
+
+    ckpt = latest_checkpoint(run)
+    if ckpt is None:
+        raise FileNotFoundError(f"{run}: no checkpoint; was the run finished?")
+    return ckpt
+
+
+def plan(args: argparse.Namespace) -> list[Step]:
+    """Every step of the grid, in an order that respects the dependencies."""
+    root = Path(args.out)
+    py = [sys.executable]
+    common = (["--config", args.config] if args.config else []) + [f"--set={s}" for s in args.set]
+    scenes = ["--scenes", args.scenes] if args.scenes else []
+    eval_scenes = ["--scenes", args.eval_scenes] if args.eval_scenes else []
+    sft_eval = ["--eval-scenes", args.eval_scenes] if args.eval_scenes else []
+    steps: list[Step] = []
+
+    def evaluate(name: str, seed: int | None, policy: str, needs: tuple[str, ...], loops: tuple[str, ...]) -> None:
+        for loop in loops:
+            out = eval_dir(root, name, seed, loop)
+            k = OPEN_LOOP_K if loop == "open" else None
+            steps.append(Step(
+                f"eval/{loop}/{out.name}",
+                [*py, "-m", "sim.closed_loop_eval", "--policy", policy, "--out", str(out), *eval_scenes,
+                 "--num-scenes", str(args.num_eval_scenes), "--workers", str(args.eval_workers), *common,
+                 *(["--replan-every", str(k)] if k else [])],
+                out, needs))
+
+    evaluate("constant_velocity", None, "constant_velocity", (), ("open", "closed"))
+    for seed in args.seeds:
+        for variant, sets in SFT_VARIANTS.items():
+            if variant not in args.sft_variants:
+                continue
+            out = sft_dir(root, variant, seed)
+            steps.append(Step(
+                f"sft/{out.name}",
+                [*py, "-m", "learner", "--stage", "sft", "--out", str(out), *scenes, *sft_eval, *common,
+                 f"--set=sft.seed={seed}", *[f"--set={s}" for s in sets]],
+                out, resumable=True))
+            loops = ("open", "closed") if variant == "sft" else ("open",)
+            evaluate(variant, seed, f"@{out}", (f"sft/{out.name}",), loops)
+        base = f"sft/{sft_dir(root, 'sft', seed).name}"
+        for variant, sets in RLFT_VARIANTS.items():
+            if variant not in args.rlft_variants:
+                continue
+            out = rlft_dir(root, variant, seed)
+            serial = args.rlft_mode == "serial"
+            seeds = [f"--set=rl.seed={seed}", f"--set=actor.seed={seed}"]
+            steps.append(Step(
+                f"rlft/{out.name}",
+                [*py, "-m", "learner", "--stage", "rlft", *(["--serial"] if serial else []),
+                 "--init", f"@{sft_dir(root, 'sft', seed)}", "--out", str(out), *scenes, *common, *seeds,
+                 *[f"--set={s}" for s in sets]],
+                out, (base,), resumable=True, actors=0 if serial else args.actors,
+                companion=None if serial else [*py, "-m", "actors", "--n", str(args.actors), "--run", out.name,
+                                               *scenes, *common, *seeds, *[f"--set={s}" for s in sets]]))
+            loops = ("open", "closed") if variant == DEFAULT_RLFT else ("open",)
+            evaluate(f"rlft_{variant}", seed, f"@{out}", (f"rlft/{out.name}",), loops)
+    return steps
+
+
+def resolve(argv: list[str]) -> list[str]:
+    """`@RUN` arguments become RUN's newest checkpoint (known only once RUN has finished)."""
+    return [str(final_checkpoint(Path(a[1:]))) if a.startswith("@") else a for a in argv]
+
+
+class Runner:
+    """Runs steps as subprocesses, up to `jobs` at a time, each with its share of the CPU threads."""
+
+    def __init__(self, steps: list[Step], root: Path, jobs: int, dry_run: bool = False) -> None:
+        self.steps, self.root, self.jobs, self.dry_run = steps, root, max(1, jobs), dry_run
+        self.logs = root / "logs"
+        self.times: dict[str, float] = {}
+        self.companions: dict[str, subprocess.Popen] = {}  # step name -> the process beside it
+        threads = max(1, (os.cpu_count() or 1) // self.jobs)
+        self.env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", str(threads)),
+                    "MPLBACKEND": "Agg", "PYTHONUNBUFFERED": "1"}
+
+    def run(self) -> list[str]:
+        """Run every unfinished step; returns the names of the steps that failed (their dependants are skipped)."""
+        pending = [s for s in self.steps if not s.done.exists()]
+        finished = {s.name for s in self.steps if s.done.exists()}
+        failed: set[str] = set()
+        print(f"reproduce: {len(self.steps)} steps, {len(finished)} already done, {len(pending)} to run "
+              f"({self.jobs} at a time, OMP_NUM_THREADS={self.env['OMP_NUM_THREADS']})", flush=True)
+        running: dict[str, tuple[subprocess.Popen, float, Step]] = {}
+        t_start = time.monotonic()
+        while pending or running:
+            for step in list(pending):
+                if len(running) >= self.jobs:
+                    break
+                if any(n in failed for n in step.needs):
+                    pending.remove(step)
+                    failed.add(step.name)
+                    print(f"  skip {step.name}: a step it needs failed", flush=True)
+                elif all(n in finished for n in step.needs):
+                    pending.remove(step)
+                    proc = self.start(step)
+                    if proc is None:
+                        finished.add(step.name)
+                    else:
+                        running[step.name] = (proc, time.monotonic(), step)
+            for name, (proc, started, step) in list(running.items()):
+                if proc.poll() is None:
+                    continue
+                del running[name]
+                self.stop_companion(step)
+                took = time.monotonic() - started
+                if proc.returncode == 0:
+                    step.done.write_text(json.dumps({"wall_s": round(took, 1),
+                                                     **({"actors": step.actors} if step.actors else {})}))
+                    finished.add(name)
+                    status = "done"
+                else:
+                    failed.add(name)
+                    status = f"FAILED (exit {proc.returncode}, see {self.log_path(step)})"
+                done = sum(1 for s in self.steps if s.name in finished)
+                print(f"  [{done}/{len(self.steps)}, {(time.monotonic() - t_start) / 60:.1f} min] {name}: {status} "
+                      f"in {took / 60:.1f} min", flush=True)
+            if running:
+                time.sleep(0.5)
+        return sorted(failed)
+
+    def log_path(self, step: Step) -> Path:
+        return self.logs / (step.name.replace("/", "__") + ".log")
+
+    def start(self, step: Step) -> subprocess.Popen | None:
+        # A dry run cannot know the checkpoints of runs it did not make: it shows them as `@RUN`.
+        argv = list(step.argv) if self.dry_run else resolve(step.argv)
+        if step.resumable and list((step.out / "checkpoints").glob("step_*")):
+            argv.append("--resume")
+        companion = list(step.companion or [])
+        if companion:  # learner and actors meet on a loopback port of their own: cells may run side by side
+            from experiments.launch import free_port, loopback_args
+
+            link = loopback_args(free_port())
+            argv, companion = argv + link, companion + link
+        print(f"  start {step.name}: {shlex.join(argv[1:])}", flush=True)
+        if companion:
+            print(f"    with {shlex.join(companion[1:])}", flush=True)
+        if self.dry_run:
+            return None
+        self.logs.mkdir(parents=True, exist_ok=True)
+        step.out.mkdir(parents=True, exist_ok=True)
+        with open(self.log_path(step), "ab") as log:  # the child keeps its own copy of the handle
+            proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=self.env)
+        if companion:
+            with open(self.log_path(step).with_suffix(".actors.log"), "ab") as side:
+                self.companions[step.name] = subprocess.Popen(companion, stdout=side, stderr=subprocess.STDOUT,
+                                                              env={**self.env, "OMP_NUM_THREADS": "1"})
+        return proc
+
+    def stop_companion(self, step: Step, grace_s: float = 30.0) -> None:
+        """The actors leave when their learner says stop; any still there after `grace_s` are terminated."""
+        proc = self.companions.pop(step.name, None)
+        if proc is None:
+            return
+        try:
+            proc.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            proc.terminate()
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m experiments.reproduce", description=__doc__.splitlines()[0],
+                                epilog="Finished steps are skipped: run the same command again to resume.")
+    p.add_argument("--out", default="runs/reproduce", help="output root (default: runs/reproduce)")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1], help="seeds of every cell (default: 0 1)")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="steps run at once, each with cpu_count/jobs threads (default: 1)")
+    p.add_argument("--config", default=None, help="TOML config of every run (default: configs/default.toml)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override for every run, repeatable (e.g. --set rl.steps=20)")
+    p.add_argument("--scenes", default=None, metavar="GLOB", help="training scenes (default: data.train_glob)")
+    p.add_argument("--eval-scenes", default=None, metavar="GLOB", help="eval scenes (default: data.eval_glob)")
+    p.add_argument("--num-eval-scenes", type=int, default=500, help="eval scenes per evaluation, 0 = all (default: 500)")
+    p.add_argument("--eval-workers", type=int, default=1, help="worker processes of each closed-loop evaluation")
+    p.add_argument("--rlft-mode", choices=("distributed", "serial"), default="distributed",
+                   help="RLFT as learner + actor processes over Zenoh, as in the demo (default), or --serial "
+                        "in the learner process")
+    p.add_argument("--actors", type=int, default=2, help="actor processes of each distributed RLFT run (default: 2)")
+    p.add_argument("--sft-variants", nargs="+", default=list(SFT_VARIANTS), choices=list(SFT_VARIANTS),
+                   help="SFT cells to run (default: all)")
+    p.add_argument("--rlft-variants", nargs="+", default=list(RLFT_VARIANTS), choices=list(RLFT_VARIANTS),
+                   help="RLFT cells to run (default: all)")
+    p.add_argument("--dry-run", action="store_true", help="print the commands of the unfinished steps and stop")
+    p.add_argument("--report-only", action="store_true", help="only (re)write the report from what has finished")
+    p.add_argument("--update-readme", default=None, metavar="README",
+                   help="also rewrite README's generated results block from this report and --demo's")
+    p.add_argument("--demo", default="runs/demo", help="demo run whose report goes into the README (default: runs/demo)")
+    p.add_argument("--docs", default="docs/results", help="where the README's result images go (default: docs/results)")
+    args = p.parse_args(argv)
+    if "sft" not in args.sft_variants and args.rlft_variants:
+        p.error("the RLFT cells start from the default SFT: keep `sft` in --sft-variants")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    root = Path(args.out)
+    failed: list[str] = []
+    if not args.report_only:
+        failed = Runner(plan(args), root, args.jobs, args.dry_run).run()
+        if args.dry_run:
+            return 0
+    from experiments.grid_report import update_readme, write_report
+
+    root.mkdir(parents=True, exist_ok=True)
+    report = write_report(root, args.seeds)
+    print(report.read_text())
+    print(f"wrote {report}, {root / 'results.json'}")
+    if args.update_readme:
+        update_readme(Path(args.update_readme), root, Path(args.demo), Path(args.docs))
+        print(f"updated {args.update_readme} (images in {args.docs})")
+    if failed:
+        print(f"error: {len(failed)} steps failed or were skipped: {', '.join(failed)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,209 @@
+"""The backend-independent policy interface: encode, sample, teacher-forced forward, value head."""
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import torch
+from torch import nn
+
+
+@dataclass(frozen=True)
+class SampleOutput:
+    """A batch of sampled plans. B rows, L = steps taken (<= max_new_tokens).
+
+    tokens   (B, L) int64, sampled ids without BOS; pad_id after a row's EOS
+    logprobs (B, L) float32, log-prob of each token under the distribution it was drawn from
+             (logits / temperature; greedy: temperature 1); 0 where mask is False
+    mask     (B, L) bool, True up to and including the row's EOS
+    """
+
+    tokens: torch.Tensor
+    logprobs: torch.Tensor
+    mask: torch.Tensor
+
+    def validate(self) -> None:
+        if not (self.tokens.shape == self.logprobs.shape == self.mask.shape and self.tokens.dim() == 2):
+            raise ValueError(f"SampleOutput shapes differ: {self.tokens.shape}, {self.logprobs.shape}, {self.mask.shape}")
+        if self.tokens.dtype != torch.int64 or self.mask.dtype != torch.bool:
+            raise ValueError(f"SampleOutput dtypes must be int64/bool, got {self.tokens.dtype}/{self.mask.dtype}")
+
+    @property
+    def lengths(self) -> torch.Tensor:
+        """(B,) int64, tokens per row including EOS."""
+        return self.mask.sum(dim=1)
+
+
+@dataclass(frozen=True)
+class ForwardOutput:
+    """Teacher-forced outputs over target positions j = 0..L-1.
+
+    logits (B, L, V) float, position j predicts target_ids[:, j] (full vocabulary)
+    values (B, L)    float, V(s_j) from the same decoder hidden state
+    hidden (B, L, D) float, the decoder's final hidden states
+    """
+
+    logits: torch.Tensor
+    values: torch.Tensor
+    hidden: torch.Tensor
+
+    def logprobs_of(self, target_ids: torch.Tensor) -> torch.Tensor:
+        """(B, L) log pi(target_ids[:, j] | s_j) at temperature 1."""
+        logp = torch.log_softmax(self.logits.float(), dim=-1)  # (B, L, V)
+        return logp.gather(-1, target_ids.unsqueeze(-1)).squeeze(-1)  # (B, L)
+
+
+class Policy(nn.Module, abc.ABC):
+    """A vision-language planner: (raster, prompt tokens) -> plan tokens, with a value head.
+
+    images      (B, H, W, 3) uint8 rasters (converted to float / 255 inside the model)
+    prompt_ids  (B, P) int64, right-padded; prompt_mask (B, P) bool, True on real tokens
+    target_ids  (B, L) int64 plan tokens ending with EOS (no BOS)
+    """
+
+    backend: str = ""
+
+    @property
+    @abc.abstractmethod
+    def vocab_size(self) -> int:
+        """Size of the output distribution V."""
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    @abc.abstractmethod
+    def encode(self, images: torch.Tensor, prompt_ids: torch.Tensor, prompt_mask: torch.Tensor) -> Any:
+        """Run the vision and prompt encoder once; the result feeds `sample`/`forward`."""
+
+    @abc.abstractmethod
+    def sample(self, images: torch.Tensor, prompt_ids: torch.Tensor, prompt_mask: torch.Tensor,
+               max_new_tokens: int, temperature: float = 1.0, greedy: bool = False,
+               generator: torch.Generator | None = None, use_cache: bool = True,
+               median: bool = False) -> SampleOutput:
+        """Batched decoding until every row has written EOS or max_new_tokens are reached; `median`
+        (with greedy) asks for median decoding of numbers where the backend supports it."""
+
+    @abc.abstractmethod
+    def forward(self, images: torch.Tensor, prompt_ids: torch.Tensor, prompt_mask: torch.Tensor,
+                target_ids: torch.Tensor, constrained: bool = True) -> ForwardOutput:
+        """Teacher-forced pass: decoder input is BOS + target_ids[:, :-1].
+
+        constrained: apply the backend's decoding constraint (the built-in plan grammar) to the
+        logits, as `sample` does, so log-probs and KL match what was sampled (RL). SFT trains on
+        the unconstrained logits (plain cross-entropy; the constraint is a decoding-time choice).
+        A backend without a constraint ignores it.
+        """
+
+    def extra_files(self) -> dict[str, bytes]:
+        """Backend files a checkpoint must hold besides model.safetensors (e.g. an HF config)."""
+        return {}
+
+
+def sft_loss(logits: torch.Tensor, target_ids: torch.Tensor, target_mask: torch.Tensor) -> torch.Tensor:
+    """Teacher-forced cross-entropy: mean over the valid target tokens of the batch.
+
+    logits (B, L, V), target_ids (B, L) int64, target_mask (B, L) bool (padding after EOS is False).
+    """
+    nll = torch.nn.functional.cross_entropy(logits.float().transpose(1, 2), target_ids, reduction="none")  # (B, L)
+    mask = target_mask.to(nll.dtype)
+    return (nll * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+# ----------------------------------------------------------------------------- sampling helpers
+
+
+def pick_token(logits: torch.Tensor, temperature: float, greedy: bool,
+               generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """One decoding step. logits (B, V) -> (token (B,) int64, logprob (B,) float32).
+
+    The log-prob is that of the distribution the token was drawn from: softmax(logits / T),
+    or softmax(logits) when greedy, so it matches a teacher-forced pass at the same T.
+    """
+    if not greedy and temperature <= 0:
+        raise ValueError(f"temperature must be > 0 when sampling, got {temperature}")
+    scaled = logits.float() if greedy else logits.float() / temperature  # (B, V)
+    logp = torch.log_softmax(scaled, dim=-1)  # (B, V)
+    if greedy:
+        token = logp.argmax(dim=-1)  # (B,)
+    else:
+        token = torch.multinomial(logp.exp(), 1, generator=generator).squeeze(-1)  # (B,)
+    return token, logp.gather(-1, token.unsqueeze(-1)).squeeze(-1)
+
+
+def median_token(logp: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    """Median decoding of numbers: logp (B, V) log-probs, values (B, V) the signed number each token
+    leads to (NaN: none; PlanGrammar.integer_values) -> token (B,) int64.
+
+    Where at least half the mass is on tokens with a value, the token is the most likely one among
+    those of the weighted-median value; elsewhere the argmax. The argmax of an integer part split
+    between two values, then of a fraction spread thin over 100 tokens, drifts a plan away from the
+    bulk of what the model would sample (greedy plans crawl); the median stays in it.
+    """
+    p = logp.exp()  # (B, V)
+    valued = ~torch.isnan(values) & (p > 0)
+    mass = (p * valued).sum(-1)  # (B,)
+    key = torch.where(valued, values, torch.full_like(values, float("inf")))
+    order = key.argsort(dim=-1)  # (B, V) ascending value, unvalued last
+    cum = torch.cumsum((p * valued).gather(-1, order), dim=-1)  # (B, V)
+    first = (cum < 0.5 * mass[:, None]).sum(-1).clamp(max=values.shape[-1] - 1)  # (B,)
+    median = key.gather(-1, order.gather(-1, first[:, None]))  # (B, 1)
+    at_median = valued & (key == median)
+    token = torch.where(at_median, logp, torch.full_like(logp, float("-inf"))).argmax(-1)
+    return torch.where(mass >= 0.5, token, logp.argmax(-1))
+
+
+def finish_sample(tokens: list[torch.Tensor], logprobs: list[torch.Tensor], eos_id: int,
+                  pad_id: int) -> SampleOutput:
+    """Stack per-step tokens/log-probs (each (B,)) and mask everything after each row's EOS."""
+    tok = torch.stack(tokens, dim=1)  # (B, L)
+    lp = torch.stack(logprobs, dim=1).float()  # (B, L)
+    is_eos = (tok == eos_id).long()  # (B, L)
+    eos_before = torch.cumsum(is_eos, dim=1) - is_eos  # (B, L) EOS strictly before j
+    mask = eos_before == 0  # (B, L) True up to and including the first EOS
+    out = SampleOutput(tokens=tok.masked_fill(~mask, pad_id), logprobs=lp.masked_fill(~mask, 0.0), mask=mask)
+    out.validate()
+    return out
+
+
+def pick_device() -> torch.device:
+    """CUDA where present, else CPU."""
+    return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
+
+
+# ----------------------------------------------------------------------------- registry
+
+
+def _build_builtin(cfg: Any, tokenizer: Any, checkpoint_dir: str | None) -> Policy:
+    from magnified.policy.builtin import BuiltinPolicy
+    return BuiltinPolicy.from_config(cfg, tokenizer)
+
+
+def _build_hf(cfg: Any, tokenizer: Any, checkpoint_dir: str | None) -> Policy:
+    from magnified.policy.hf import HFPolicy
+    return HFPolicy.from_config(cfg, tokenizer, checkpoint_dir=checkpoint_dir)
+
+
+class Registry(dict):
+    """A plain dict that refuses to overwrite a name."""
+
+    def register(self, name: str, builder: Callable[..., Policy]) -> None:
+        if name in self:
+            raise KeyError(f"policy backend {name!r} is already registered")
+        self[name] = builder
+
+
+BACKENDS: Registry = Registry()
+BACKENDS.register("builtin", _build_builtin)
+BACKENDS.register("hf", _build_hf)
+
+
+def build_policy(cfg: Any, tokenizer: Any, checkpoint_dir: str | None = None,
+                 device: torch.device | str | None = None) -> Policy:
+    """Build the policy named by cfg.model.backend (randomly initialised; see checkpoint.py to load)."""
+    name = cfg.model.backend
+    if name not in BACKENDS:
+        raise KeyError(f"unknown model.backend {name!r} (known: {', '.join(sorted(BACKENDS))})")
+    policy = BACKENDS[name](cfg, tokenizer, checkpoint_dir)
+    return policy.to(device if device is not None else pick_device())

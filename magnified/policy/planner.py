@@ -1,0 +1,122 @@
+"""Scenes -> model inputs -> sampled text -> waypoints: the one planning path shared by actors and evaluator."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from magnified.config import Config
+from magnified.inputs.example import collate, make_example
+from magnified.types.scene import Scene
+from magnified.inputs.codec import Alignment, DecodeResult, align_tokens, check_plausible, decode_plan
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """One sampled plan for one scene.
+
+    xy          (N, 2) float64 [m] at trajectory.output_hz in the scene's ego frame at its current time;
+                the parsed waypoints, padded to N by holding the last parsed point (the origin if none)
+    num_parsed  waypoints the codec could parse; parse_ok: the text was a complete, well-formed plan
+    tokens      (L,) int64 output tokens up to and including EOS; logprobs (L,) float32 sampling log-probs
+    offsets     (L, 2) int character [start, end) of each output token in `text` (EOS: empty at the end)
+    raster      (H, W, 3) uint8 and prompt_ids (P,) int64: the model inputs, kept for the rollout
+    """
+
+    xy: np.ndarray
+    num_parsed: int
+    parse_ok: bool
+    decoded: DecodeResult
+    alignment: Alignment
+    text: str
+    tokens: np.ndarray
+    logprobs: np.ndarray
+    offsets: np.ndarray
+    raster: np.ndarray
+    prompt_ids: np.ndarray
+
+
+def output_offsets(tokenizer, ids: list[int]) -> tuple[str, np.ndarray]:
+    """Decoded text and each token's character span, for any tokenizer (prefix decoding)."""
+    if hasattr(tokenizer, "decode_with_offsets"):
+        text, offsets = tokenizer.decode_with_offsets(ids)
+        return text, np.asarray(offsets, dtype=np.int64).reshape(-1, 2)
+    spans, prev = [], 0
+    for i in range(len(ids)):
+        n = len(tokenizer.decode(ids[: i + 1]))
+        spans.append((prev, max(n, prev)))
+        prev = max(n, prev)
+    return tokenizer.decode(ids), np.asarray(spans, dtype=np.int64).reshape(-1, 2)
+
+
+def pad_plan(xy: np.ndarray, num_waypoints: int) -> np.ndarray:
+    """(K, 2) parsed waypoints -> (N, 2), holding the last point (origin when nothing parsed)."""
+    out = np.zeros((num_waypoints, 2))
+    k = min(len(xy), num_waypoints)
+    out[:k] = xy[:k]
+    if 0 < k < num_waypoints:
+        out[k:] = xy[k - 1]
+    return out
+
+
+class ModelPlanner:
+    """Plans with a policy: `plan(scenes)` samples one text plan per scene and decodes it."""
+
+    def __init__(self, policy, tokenizer, cfg: Config):
+        self.policy, self.tokenizer, self.cfg = policy, tokenizer, cfg
+
+    @torch.no_grad()
+    def plan(self, scenes: list[Scene], greedy: bool | None = None, temperature: float | None = None,
+             generator: torch.Generator | None = None) -> list[PlanResult]:
+        cfg = self.cfg
+        greedy = cfg.eval.greedy if greedy is None else greedy
+        temperature = cfg.rl.temperature if temperature is None else temperature
+        examples = [make_example(s, cfg, self.tokenizer, with_target=False) for s in scenes]
+        batch = collate(examples, self.tokenizer.pad_id)
+        dev = self.policy.device
+        out = self.policy.sample(
+            torch.from_numpy(batch["images"]).to(dev),
+            torch.from_numpy(batch["prompt_ids"]).to(dev),
+            torch.from_numpy(batch["prompt_mask"]).to(dev),
+            max_new_tokens=cfg.model.max_output_tokens, temperature=temperature, greedy=greedy,
+            generator=generator, median=greedy and cfg.eval.median,
+        )
+        tokens, logprobs, mask = (out.tokens.cpu().numpy(), out.logprobs.float().cpu().numpy(),
+                                  out.mask.cpu().numpy())
+        n = cfg.trajectory.num_waypoints
+        max_step = cfg.trajectory.max_speed_mps / cfg.trajectory.output_hz
+        results = []
+        for i, ex in enumerate(examples):
+            length = int(mask[i].sum())
+            ids = tokens[i, :length]
+            text_ids = [int(t) for t in ids if t != self.tokenizer.eos_id]
+            text, offsets = output_offsets(self.tokenizer, text_ids)
+            if length > len(text_ids):  # EOS: an empty span at the end of the text
+                offsets = np.concatenate([offsets, [[len(text), len(text)]]]).astype(np.int64)
+            decoded = check_plausible(decode_plan(text, n), max_step)
+            alignment = align_tokens(decoded, offsets, n)
+            results.append(PlanResult(
+                xy=pad_plan(decoded.xy, n), num_parsed=int(min(len(decoded.xy), n)),
+                parse_ok=decoded.status == "ok", decoded=decoded, alignment=alignment, text=text,
+                tokens=ids.astype(np.int64), logprobs=logprobs[i, :length].astype(np.float32),
+                offsets=offsets, raster=ex.raster, prompt_ids=np.asarray(ex.prompt_ids, np.int64),
+            ))
+        return results
+
+
+def load_planner(checkpoint_dir: str, cfg: Config | None = None, device: str | None = None) -> ModelPlanner:
+    """A ModelPlanner from a checkpoint directory; the checkpoint's own config is used when cfg is None.
+
+    Given a cfg, its eval and rl sections (greedy, temperature) override the checkpoint's, while the
+    model inputs (raster, prompt, trajectory, tokenizer) always come from the checkpoint.
+    """
+    import dataclasses
+
+    from magnified.io.checkpoint import load_checkpoint
+
+    policy, tokenizer, ckpt_cfg, _ = load_checkpoint(checkpoint_dir, device=device)
+    policy.eval()
+    if cfg is not None:
+        ckpt_cfg = dataclasses.replace(ckpt_cfg, eval=cfg.eval, rl=dataclasses.replace(ckpt_cfg.rl, temperature=cfg.rl.temperature))
+    return ModelPlanner(policy, tokenizer, ckpt_cfg)

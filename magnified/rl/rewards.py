@@ -1,0 +1,189 @@
+"""Rewards: named, weighted per-waypoint cost terms and their placement on output tokens."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Mapping
+
+import numpy as np
+
+from magnified.config import RewardConfig
+from magnified.metrics.planning import PlanCosts, kinematic_flags, route_arc_length
+
+
+class RewardError(ValueError):
+    """A reward was built or called with unknown terms or missing inputs."""
+
+
+@dataclass(frozen=True)
+class WaypointCosts:
+    """Costs of one plan at its N written waypoints (each the max/sum over its 10 Hz window).
+
+    overlap     (N,) int32, c_t: other agents overlapped
+    offroad     (N,) bool, I_t: ego off-road
+    valid       (N,) bool, the waypoint exists (was parsed); rewards are 0 elsewhere
+    jerk        (N,) float [m/s^3], |jerk| of the waypoint sequence at its own rate, or None
+    progress    (N,) float [m], route arc length gained over the window, or None
+    infeasible  (N,) bool, any kinematically infeasible step in the window, or None
+    """
+
+    overlap: np.ndarray
+    offroad: np.ndarray
+    valid: np.ndarray
+    jerk: np.ndarray | None = None
+    progress: np.ndarray | None = None
+    infeasible: np.ndarray | None = None
+
+    @property
+    def num_waypoints(self) -> int:
+        return int(self.overlap.shape[0])
+
+
+@dataclass(frozen=True)
+class RewardTerms:
+    """Per-waypoint rewards: total (N,) float32 and each active term's weighted share (N,) float32."""
+
+    total: np.ndarray
+    terms: dict[str, np.ndarray]
+
+
+def _need(costs: WaypointCosts, name: str) -> np.ndarray:
+    v = getattr(costs, name)
+    if v is None:
+        raise RewardError(f"reward term needs WaypointCosts.{name}, which is None")
+    return np.asarray(v, np.float64)
+
+
+# Each term maps costs to a per-waypoint COST (N,); the reward adds -weight * cost.
+TERMS: dict[str, Callable[[WaypointCosts], np.ndarray]] = {}
+
+
+def register_term(name: str, fn: Callable[[WaypointCosts], np.ndarray]) -> None:
+    if name in TERMS:
+        raise RewardError(f"reward term {name!r} is already registered")
+    TERMS[name] = fn
+
+
+register_term("overlap", lambda c: np.asarray(c.overlap, np.float64))
+register_term("offroad", lambda c: np.asarray(c.offroad, np.float64))
+register_term("comfort", lambda c: np.abs(_need(c, "jerk")))
+register_term("progress", lambda c: -_need(c, "progress"))  # progress is a reward: negative cost
+register_term("infeasibility", lambda c: _need(c, "infeasible"))
+
+
+def default_weights(cfg: RewardConfig) -> dict[str, float]:
+    """Term weights from the config: r_t = -(1-w_o) c_t - w_o I_t, plus the optional terms."""
+    return {"overlap": 1.0 - cfg.w_o, "offroad": cfg.w_o, "comfort": cfg.comfort,
+            "progress": cfg.progress, "infeasibility": cfg.infeasibility}
+
+
+class Reward:
+    """A weighted sum of named terms. Terms with weight 0 are off; an unknown name is an error."""
+
+    def __init__(self, cfg: RewardConfig | None = None, weights: Mapping[str, float] | None = None) -> None:
+        self.cfg = RewardConfig() if cfg is None else cfg
+        w = default_weights(self.cfg) if weights is None else dict(weights)
+        unknown = sorted(set(w) - set(TERMS))
+        if unknown:
+            raise RewardError(f"unknown reward term(s) {unknown}; known: {sorted(TERMS)}")
+        # reward.scale multiplies every weight and the parse-failure penalty: 0 leaves no reward at all.
+        self.weights = {name: float(v) * self.cfg.scale for name, v in w.items() if v * self.cfg.scale != 0.0}
+        self.parse_failure_penalty = float(self.cfg.parse_failure_penalty) * self.cfg.scale
+
+    def waypoint_rewards(self, costs: WaypointCosts) -> RewardTerms:
+        """Reward per waypoint (N,), 0 at invalid waypoints, with each term's share for logging."""
+        valid = np.asarray(costs.valid, bool)
+        terms = {name: np.where(valid, -w * TERMS[name](costs), 0.0).astype(np.float32)
+                 for name, w in self.weights.items()}
+        total = np.sum(list(terms.values()), axis=0) if terms else np.zeros(valid.shape)
+        return RewardTerms(total=np.asarray(total, np.float32), terms=terms)
+
+    def token_rewards(self, waypoint_rewards: np.ndarray, waypoint_token: np.ndarray, num_tokens: int,
+                      failure_token: int | None, missing_waypoints: int = 0) -> np.ndarray:
+        """token_rewards with this reward's level and parse-failure penalty, charged once per waypoint the
+        plan failed to write (at least once), so stopping early never costs less than the waypoints it skips."""
+        penalty = self.parse_failure_penalty * max(1, int(missing_waypoints))
+        return token_rewards(waypoint_rewards, waypoint_token, num_tokens, failure_token, penalty, self.cfg.level)
+
+
+# ----------------------------------------------------------------------------- 10 Hz -> waypoints
+
+
+def per_waypoint(c_10hz: np.ndarray, steps_per_waypoint: int) -> np.ndarray:
+    """Max of a (T,) 10 Hz series over each waypoint's window of steps (k*s, (k+1)*s]: (T // s,).
+
+    Waypoint k (0-based) sits at 10 Hz step (k+1)*s, so its window is array indices
+    k*s .. (k+1)*s - 1 and no overlap between two waypoints is missed.
+    """
+    c = np.asarray(c_10hz)
+    s = int(steps_per_waypoint)
+    if s < 1 or c.shape[-1] % s:
+        raise ValueError(f"per_waypoint: {c.shape[-1]} steps do not split into windows of {s}")
+    return c.reshape(c.shape[:-1] + (c.shape[-1] // s, s)).max(axis=-1)
+
+
+def waypoint_costs(costs: PlanCosts, row: int, steps_per_waypoint: int, plan_10hz: np.ndarray | None = None,
+                   dt: float = 0.1, route_xy: np.ndarray | None = None, route_valid: np.ndarray | None = None,
+                   initial_speed: float | None = None, initial_heading: float = 0.0,
+                   origin_xy=(0.0, 0.0)) -> WaypointCosts:
+    """WaypointCosts of plan `row` of `costs` (10 Hz); jerk, infeasibility and (with a route)
+    progress are filled in when its 10 Hz plan (T, 2) [m] is given. Jerk and infeasibility are
+    judged at the waypoints' own rate (every `steps_per_waypoint` steps), so the kinks of a
+    linearly upsampled plan do not count as spikes."""
+    s = steps_per_waypoint
+    valid = ~per_waypoint(~costs.valid[row], s)  # a waypoint is scored only when its whole window is valid
+    jerk = progress = infeasible = None
+    if plan_10hz is not None:
+        plan = np.asarray(plan_10hz, np.float64)  # (T, 2)
+        h = dt * s  # [s] between waypoints
+        p = np.concatenate([np.asarray(origin_xy, np.float64)[None], plan[s - 1::s]])  # (N+1, 2) waypoints
+        vel = np.diff(p, axis=0) / h  # (N, 2) [m/s]
+        v0 = vel[:1] if initial_speed is None else np.array([[initial_speed * np.cos(initial_heading),
+                                                             initial_speed * np.sin(initial_heading)]])
+        acc = np.diff(np.concatenate([v0, vel]), axis=0) / h  # (N, 2) [m/s^2]
+        jerk = np.linalg.norm(np.diff(np.concatenate([acc[:1], acc]), axis=0) / h, axis=-1)  # (N,) [m/s^3]
+        flags, _ = kinematic_flags(plan[None], dt, None if initial_speed is None else [initial_speed],
+                                   initial_heading, np.asarray(origin_xy, np.float64)[None],
+                                   costs.valid[row][None], window_steps=s)
+        infeasible = per_waypoint(flags[0], s)
+        if route_xy is not None:
+            rv = np.ones(len(route_xy), bool) if route_valid is None else route_valid
+            arc, ok = route_arc_length(p, route_xy, rv)  # (N+1,)
+            progress = np.diff(arc) if ok.all() else np.zeros(len(arc) - 1)
+    return WaypointCosts(overlap=per_waypoint(costs.overlap[row], s).astype(np.int32),
+                         offroad=per_waypoint(costs.offroad[row] & costs.offroad_valid[row], s), valid=valid,
+                         jerk=jerk, progress=progress, infeasible=infeasible)
+
+
+# ----------------------------------------------------------------------------- tokens
+
+
+def token_rewards(waypoint_rewards: np.ndarray, waypoint_token: np.ndarray, num_tokens: int,
+                  failure_token: int | None, parse_failure_penalty: float, level: str = "token") -> np.ndarray:
+    """Per-token rewards (L,) float32 for an output of `num_tokens` tokens.
+
+    Waypoint k's reward goes on token waypoint_token[k] (the codec's alignment: the token just
+    before the ` and ` that ends it, or its own last token for the final waypoint); the parse
+    failure, if any, puts -parse_failure_penalty on `failure_token`; every other token gets 0.
+    level "sequence" puts the sum of all of it on the last token instead.
+    """
+    r = np.asarray(waypoint_rewards, np.float64).reshape(-1)
+    idx = np.asarray(waypoint_token, np.int64).reshape(-1)
+    if r.shape != idx.shape:
+        raise ValueError(f"token_rewards: {r.shape[0]} waypoint rewards but {idx.shape[0]} token indices")
+    if level not in ("token", "sequence"):
+        raise ValueError(f"token_rewards: level must be token or sequence, not {level!r}")
+    out = np.zeros(int(num_tokens), np.float64)
+    bad = idx[(idx < 0) | (idx >= num_tokens)]
+    if len(bad):
+        raise ValueError(f"token_rewards: token index {int(bad[0])} outside an output of {num_tokens} tokens")
+    np.add.at(out, idx, r)
+    if failure_token is not None:
+        if not 0 <= failure_token < num_tokens:
+            raise ValueError(f"token_rewards: failure token {failure_token} outside an output of {num_tokens} tokens")
+        out[failure_token] -= parse_failure_penalty
+    if level == "sequence":
+        total = out.sum()
+        out[:] = 0.0
+        if num_tokens:
+            out[-1] = total
+    return out.astype(np.float32)

@@ -1,0 +1,94 @@
+"""Score a sampled plan against its scene: per-waypoint costs, token-level rewards, the Rollout record."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from magnified.config import Config
+from magnified.metrics.planning import PlanCosts, score_plans
+from magnified.policy.planner import PlanResult
+from magnified.rl.rewards import Reward, waypoint_costs
+from magnified.io.rollout import RolloutData
+from magnified.types.scene import Scene
+from magnified.inputs.codec import upsample
+
+
+@dataclass(frozen=True)
+class ScoredPlan:
+    """One plan's RL signal.
+
+    token_rewards (L,) float32, one per output token (EOS included)
+    overlap (K,) int32 c_t and offroad (K,) bool I_t at the K parsed waypoints
+    terms {name: summed reward of that term}; costs: the 10 Hz PlanCosts (1, T)
+    """
+
+    token_rewards: np.ndarray
+    overlap: np.ndarray
+    offroad: np.ndarray
+    terms: dict[str, float]
+    costs: PlanCosts
+
+
+def steps_per_waypoint(cfg: Config) -> int:
+    s = cfg.trajectory.sim_hz / cfg.trajectory.output_hz
+    if abs(s - round(s)) > 1e-9:
+        raise ValueError(f"sim_hz {cfg.trajectory.sim_hz} is not a multiple of output_hz {cfg.trajectory.output_hz}")
+    return int(round(s))
+
+
+def score_plan(scene: Scene, plan: PlanResult, cfg: Config, reward: Reward) -> ScoredPlan:
+    """Costs and token rewards of `plan` in `scene`, which must be in the SDC's ego frame at t0."""
+    s = steps_per_waypoint(cfg)
+    xy10 = upsample(plan.xy, cfg.trajectory.output_hz, cfg.trajectory.sim_hz)  # (T, 2)
+    valid10 = np.arange(len(xy10)) < plan.num_parsed * s  # (T,) only parsed waypoints are scored
+    costs = score_plans(scene, xy10[None], plan_valid=valid10[None])
+    wc = waypoint_costs(costs, 0, s, plan_10hz=xy10)
+    terms = reward.waypoint_rewards(wc)
+    k = plan.num_parsed
+    missing = cfg.trajectory.num_waypoints - k
+    rewards = reward.token_rewards(terms.total[:k], plan.alignment.waypoint_token[:k], len(plan.tokens),
+                                   plan.alignment.failure_token, missing_waypoints=missing)
+    summed = {name: float(v[:k].sum()) for name, v in terms.terms.items()}
+    if plan.alignment.failure_token is not None:
+        summed["parse_failure"] = -reward.parse_failure_penalty * max(1, missing)
+    return ScoredPlan(token_rewards=rewards, overlap=wc.overlap[:k], offroad=wc.offroad[:k], terms=summed,
+                      costs=costs)
+
+
+def boxes_at_t0(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """Ego box (5,) and the other valid agents' boxes (A, 5) at t0: x, y, length, width, heading."""
+    t0, tr = scene.current_time_index, scene.tracks
+    rows = np.stack([tr.x[:, t0], tr.y[:, t0], tr.length[:, t0], tr.width[:, t0], tr.heading[:, t0]], -1)
+    others = tr.valid[:, t0] & (np.arange(tr.num_objects) != scene.sdc_index)
+    return rows[scene.sdc_index].astype(np.float32), rows[others].astype(np.float32)
+
+
+def to_rollout(scene: Scene, plan: PlanResult, scored: ScoredPlan, *, run: str, actor_id: str,
+               policy_version: int, seed: int) -> RolloutData:
+    """The self-contained Rollout record of one scored plan (scene in the ego frame at t0)."""
+    ego, agents = boxes_at_t0(scene)
+    k = plan.num_parsed
+    return RolloutData(
+        run=run, actor_id=actor_id, policy_version=int(policy_version), scene_id=scene.scenario_id,
+        time_index=scene.current_time_index, seed=int(seed), raster=plan.raster, prompt_ids=plan.prompt_ids,
+        output_ids=plan.tokens, sample_logprobs=plan.logprobs, token_rewards=scored.token_rewards,
+        waypoints=plan.xy[:k], overlap_counts=scored.overlap, offroad=scored.offroad, parse_ok=plan.parse_ok,
+        parse_status=plan.decoded.status, ego_box=ego, agent_boxes=agents, reward_terms=scored.terms,
+    )
+
+
+def collect_rollouts(planner, reward: Reward, scenes: list[Scene], *, samples_per_scene: int, run: str,
+                     actor_id: str, policy_version: int, seed: int, generator=None) -> list[RolloutData]:
+    """Sample `samples_per_scene` plans per scene with the planner's sampling temperature and score them.
+
+    The one sampling-and-scoring path, shared by the actor processes and the learner's serial mode.
+    Scenes may be in any frame; each is moved to its SDC's ego frame at t0 first.
+    """
+    from magnified.types.route import with_route
+
+    egos = [with_route(s).in_ego_frame() for s in scenes]
+    egos = [s for s in egos for _ in range(samples_per_scene)]
+    plans = planner.plan(egos, greedy=False, temperature=planner.cfg.rl.temperature, generator=generator)
+    return [to_rollout(s, p, score_plan(s, p, planner.cfg, reward), run=run, actor_id=actor_id,
+                       policy_version=policy_version, seed=seed) for s, p in zip(egos, plans)]
