@@ -1,0 +1,398 @@
+"""Paired comparison of two `python -m sim.closed_loop_eval` directories on the same scenes."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+RATE_KEYS = ("overlap_rate", "offroad_rate", "parse_failure_rate", "kinematic_infeasibility_rate")  # 0/1 per scene
+CONTINUOUS_KEYS = ("ade_3s", "ade_5s", "ade_8s", "fde_3s", "fde_5s", "fde_8s", "overlap_count", "route_progress")
+SAMPLE_KEYS = ("overlap_rate", "offroad_rate", "ade_8s", "overlap_count")  # per-scene means over K sampled plans
+SECTIONS = ("open_loop", "closed_loop")  # the per-scene metric records
+SAMPLES = "samples"  # a per_scene line's optional means over K sampled plans
+SAMPLES_SECTION = "samples_open_loop"  # its section in the comparison
+TITLES = {"open_loop": "open loop", "closed_loop": "closed loop", SAMPLES_SECTION: "sampled plans, open loop"}
+CONFIDENCE = 0.95  # of every interval
+MIN_RESAMPLES = 2000  # bootstrap resamples per metric, at least (compare_dirs and the CLI)
+BOOTSTRAP_CHUNK = 4_000_000  # values per vectorised bootstrap batch (bounds memory on large evals)
+BCA_MAX_SCENES = 5000  # BCa's jackknife costs O(n^2); above this many scenes, percentile intervals (they converge)
+
+# DESIGN.md, "Claims": judged on the open-loop records.
+VERDICT_SECTION = "open_loop"
+VERDICT_RATES = ("overlap_rate", "offroad_rate")  # each must fall ...
+VERDICT_MAX_P = 0.05  # ... with McNemar p below this
+VERDICT_ADE_KEY = "ade_8s"
+VERDICT_MAX_ADE_RELATIVE = 0.10  # upper end of ADE@8s's relative-change interval, at most +10 %
+HOLDS, NOT_SHOWN = "holds", "not shown"
+
+RATE_METHOD = ("relative change = other rate / base rate - 1; its interval is the delta method on the log of the "
+               "ratio of paired proportions (Agresti, Categorical Data Analysis, matched pairs): "
+               "var = (fixed + broken) / (base failures * other failures); with no other failures the lower end is "
+               "-1 and the upper end uses 0.5 added to every cell; undefined (null) when the base rate is 0")
+MEAN_METHOD = ("paired bootstrap over scenes (scipy.stats.bootstrap, paired=True, BCa; percentile where BCa degenerates "
+               "or past BCA_MAX_SCENES scenes) of the mean difference and of difference / base mean; a constant "
+               "difference d gives (d, d)")
+
+
+class CompareError(ValueError):
+    """Bad input; the message reads `<what>, <where>`."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RateComparison:
+    """A paired 0/1 outcome (1 = the scene fails) over the n scenes both sides define. fixed: base failed, other
+    passed; broken: base passed, other failed. relative_change = other_rate / base_rate - 1 (None when base_rate
+    is 0), relative_ci its 95 % interval (RATE_METHOD); mcnemar_p the exact two-sided McNemar p."""
+    n: int
+    base_rate: float | None
+    other_rate: float | None
+    difference: float | None  # other_rate - base_rate
+    relative_change: float | None
+    relative_ci: tuple[float, float] | None
+    fixed: int
+    broken: int
+    both_failed: int
+    both_passed: int
+    mcnemar_p: float
+
+
+@dataclasses.dataclass(frozen=True)
+class MeanComparison:
+    """A paired continuous metric (in its own units) over the n scenes where both sides are valid.
+    difference = mean(other - base); relative_change = difference / base_mean (None when base_mean is 0); each with a
+    95 % paired bootstrap interval (MEAN_METHOD); interval_method names how each interval was found."""
+    n: int
+    base_mean: float | None
+    other_mean: float | None
+    difference: float | None
+    difference_ci: tuple[float, float] | None
+    relative_change: float | None
+    relative_ci: tuple[float, float] | None
+    interval_method: str
+
+
+@dataclasses.dataclass(frozen=True)
+class Comparison:
+    """OTHER against BASE: rates[section][key] and continuous[section][key], sections as in TITLES."""
+    base: str
+    other: str
+    num_scenes: int
+    paired_by: tuple[str, ...]
+    seed: int
+    resamples: int
+    rates: dict[str, dict[str, RateComparison]]
+    continuous: dict[str, dict[str, MeanComparison]]
+
+    def to_json(self) -> dict:
+        """compare.json: this dataclass's fields, the methods, the verdict and its checks (non-finite -> null)."""
+        d = dataclasses.asdict(self)
+        d["methods"] = {"rates": RATE_METHOD, "continuous": MEAN_METHOD,
+                        "mcnemar": "exact: binomtest(broken, fixed + broken, 0.5), two-sided; 1 with no discordant scene"}
+        d["verdict_checks"] = verdict_checks(self)
+        d["verdict"] = verdict(self)
+        return json.loads(json.dumps(d), parse_constant=lambda _: None)  # non-finite floats -> null, tuples -> lists
+
+
+def mcnemar_p(fixed: int, broken: int) -> float:
+    """Exact two-sided McNemar p-value from the discordant counts; 1.0 when there are none."""
+    if fixed + broken == 0:
+        return 1.0
+    return float(stats.binomtest(int(broken), int(fixed + broken), 0.5).pvalue)
+
+
+def _ratio_interval(both: int, fixed: int, broken: int) -> tuple[float, float] | None:
+    """95 % interval of other/base - 1 for paired proportions (RATE_METHOD)."""
+    base_fail, other_fail = both + fixed, both + broken
+    if base_fail == 0:
+        return None
+    z = float(stats.norm.ppf(0.5 + CONFIDENCE / 2))
+    if other_fail == 0:  # the ratio's estimate is 0, its log undefined: bound the upper end with 0.5 per cell
+        base_fail, other_fail, discordant = base_fail + 1.0, 1.0, fixed + broken + 1.0
+        return -1.0, math.exp(math.log(other_fail / base_fail) + z * math.sqrt(discordant / base_fail)) - 1.0
+    log_ratio = math.log(other_fail / base_fail)
+    se = math.sqrt((fixed + broken) / (base_fail * other_fail))
+    return math.exp(log_ratio - z * se) - 1.0, math.exp(log_ratio + z * se) - 1.0
+
+
+def _masked(base, other, valid) -> tuple[np.ndarray, np.ndarray]:
+    ok = slice(None) if valid is None else np.asarray(valid, bool)
+    return np.asarray(base, float)[ok], np.asarray(other, float)[ok]  # (n,), (n,)
+
+
+def paired_rate(base, other, valid=None) -> RateComparison:
+    """Compare per-scene 0/1 outcomes base (n,) and other (n,), over the scenes where valid (n,) bool is set."""
+    b, o = _masked(base, other, valid)
+    if not (np.isin(b, (0.0, 1.0)).all() and np.isin(o, (0.0, 1.0)).all()):
+        raise ValueError("a rate must be 0 or 1 per scene")
+    b, o = b.astype(bool), o.astype(bool)
+    n = len(b)
+    both, fixed, broken = int((b & o).sum()), int((b & ~o).sum()), int((~b & o).sum())
+    base_rate, other_rate = (float(b.mean()), float(o.mean())) if n else (None, None)
+    relative = None if not base_rate else other_rate / base_rate - 1.0
+    return RateComparison(n, base_rate, other_rate, None if n == 0 else other_rate - base_rate, relative,
+                          _ratio_interval(both, fixed, broken), fixed, broken, both, n - both - fixed - broken,
+                          mcnemar_p(fixed, broken))
+
+
+_STATISTICS = {"difference": lambda b, o, axis=-1: np.mean(o - b, axis=axis),  # (...,) over resamples
+               "relative": lambda b, o, axis=-1: np.mean(o - b, axis=axis) / np.mean(b, axis=axis)}
+
+
+def _bootstrap(statistic, b: np.ndarray, o: np.ndarray, seed: int, resamples: int):
+    """(95 % paired bootstrap interval, method) of statistic(b, o); (None, "undefined") where it is not finite."""
+    batch = max(1, BOOTSTRAP_CHUNK // len(b))
+    for method in ("BCa", "percentile") if len(b) <= BCA_MAX_SCENES else ("percentile",):
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
+            warnings.simplefilter("ignore")
+            try:
+                res = stats.bootstrap((b, o), statistic, paired=True, vectorized=True, n_resamples=resamples,
+                                      batch=batch, confidence_level=CONFIDENCE, method=method,
+                                      rng=np.random.default_rng(seed))
+            except ValueError:
+                continue
+        lo, hi = (float(x) for x in res.confidence_interval)
+        if math.isfinite(lo) and math.isfinite(hi):
+            return (lo, hi), method
+    return None, "undefined"
+
+
+def paired_mean(base, other, valid=None, seed: int = 0, resamples: int = MIN_RESAMPLES) -> MeanComparison:
+    """Compare per-scene values base (n,) and other (n,) over the scenes where valid (n,) bool is set.
+
+    Each bootstrap draws from a fresh np.random.default_rng(seed), so both intervals use the same resamples.
+    """
+    b, o = _masked(base, other, valid)
+    n = len(b)
+    if n == 0:
+        return MeanComparison(0, None, None, None, None, None, None, "undefined")
+    d = o - b
+    base_mean, diff = float(b.mean()), float(d.mean())
+    relative = diff / base_mean if base_mean != 0 else None
+    if np.ptp(d) == 0:  # every scene moved by the same amount: no sampling spread in the difference
+        diff_ci, diff_method = (diff, diff), "exact"
+    else:
+        diff_ci, diff_method = _bootstrap(_STATISTICS["difference"], b, o, seed, resamples)
+    if relative is None:
+        rel_ci, rel_method = None, "undefined"
+    elif diff == 0 and diff_method == "exact":
+        rel_ci, rel_method = (0.0, 0.0), "exact"
+    else:
+        rel_ci, rel_method = _bootstrap(_STATISTICS["relative"], b, o, seed, resamples)
+    method = diff_method if diff_method == rel_method else f"difference {diff_method}, relative {rel_method}"
+    return MeanComparison(n, base_mean, float(o.mean()), diff, diff_ci, relative, rel_ci, method)
+
+
+def _name(key: tuple) -> str:
+    return repr(key[0]) if key[1] is None else f"{key[0]!r} at time_index {key[1]}"
+
+
+def load_per_scene(directory) -> dict[tuple[str, int | None], dict]:
+    """directory/per_scene.jsonl as {(scenario_id, time_index or None): line}, in file order; duplicates refused."""
+    path = Path(directory) / "per_scene.jsonl"
+    if not path.is_file():
+        raise CompareError(f"no per_scene.jsonl (write one with python -m sim.closed_loop_eval), {directory}")
+    records, first_line = {}, {}  # key -> line, key -> its line number
+    with open(path) as f:
+        for line_no, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError as e:
+                raise CompareError(f"bad JSON ({e.msg}), {path}:{line_no}") from None
+            if not isinstance(rec, dict) or rec.get("scenario_id") is None:
+                raise CompareError(f"a line without a scenario_id, {path}:{line_no}")
+            t = rec.get("time_index")
+            if t is not None and (isinstance(t, bool) or not isinstance(t, int)):
+                raise CompareError(f"time_index {t!r} is not an integer, {path}:{line_no}")
+            key = (str(rec["scenario_id"]), t)
+            if key in records:
+                raise CompareError(f"duplicate scene {_name(key)} (first on line {first_line[key]}), {path}:{line_no}")
+            records[key], first_line[key] = rec, line_no
+    if not records:
+        raise CompareError(f"no scenes, {path}")
+    return records
+
+
+def _by_scenario_id(records: dict, path: Path) -> dict:
+    """records keyed by (scenario_id, None): for pairing with a file written before time_index existed."""
+    out: dict = {}
+    for (sid, _), rec in records.items():
+        if out.setdefault((sid, None), rec) is not rec:
+            raise CompareError(f"scene {sid!r} appears twice and the other side has no time_index to tell them "
+                               f"apart, {path / 'per_scene.jsonl'}")
+    return out
+
+
+def _pair(base_dir: Path, other_dir: Path, base: dict, other: dict) -> tuple[list, list, tuple[str, ...]]:
+    """The two sides' lines in BASE's order, paired by key; refuses, naming the first scene not on both sides."""
+    timed = [any(t is not None for _, t in side) for side in (base, other)]
+    paired_by: tuple[str, ...] = ("scenario_id", "time_index") if all(timed) else ("scenario_id",)
+    if timed[0] != timed[1]:
+        base, other = _by_scenario_id(base, base_dir), _by_scenario_id(other, other_dir)
+    differ = len(set(base) ^ set(other))
+    for have, lack, have_dir, lack_dir in ((base, other, base_dir, other_dir), (other, base, other_dir, base_dir)):
+        for key in have:
+            if key not in lack:
+                raise CompareError(f"scene {_name(key)} of {have_dir / 'per_scene.jsonl'} is missing "
+                                   f"({differ} scenes are not on both sides), {lack_dir / 'per_scene.jsonl'}")
+    return list(base.values()), [other[k] for k in base], paired_by
+
+
+def _column(lines: list[dict], section: str, key: str) -> tuple[np.ndarray, np.ndarray]:
+    """(n,) float values of lines[i][section][key] and (n,) bool valid: present, not null, finite, `_valid` not False."""
+    values, valid = np.zeros(len(lines)), np.zeros(len(lines), bool)
+    for i, line in enumerate(lines):
+        rec = line.get(section)
+        if not isinstance(rec, dict) or rec.get(key) is None or rec.get(key + "_valid", True) is False:
+            continue
+        try:
+            values[i] = float(rec[key])
+        except (TypeError, ValueError):
+            raise CompareError(f"{section}.{key} is not a number ({rec[key]!r}), scene {line['scenario_id']!r}") from None
+        valid[i] = math.isfinite(values[i])
+    return values, valid
+
+
+def compare_dirs(base: Path, other: Path, seed: int = 0, resamples: int = MIN_RESAMPLES) -> Comparison:
+    """OTHER against BASE, paired scene by scene; raises CompareError on bad input."""
+    base, other = Path(base), Path(other)
+    if resamples < MIN_RESAMPLES:
+        raise CompareError(f"{resamples} bootstrap resamples are fewer than {MIN_RESAMPLES}, --resamples")
+    sides = [load_per_scene(base), load_per_scene(other)]
+    for d, recs in zip((base, other), sides):  # metrics.json agrees on the scene count (catches a truncated file)
+        try:
+            declared = json.loads((d / "metrics.json").read_text()).get("num_scenes")
+        except (OSError, ValueError, AttributeError):
+            raise CompareError(f"no metrics.json object (not a sim.closed_loop_eval directory), {d}") from None
+        if isinstance(declared, int) and declared != len(recs):
+            raise CompareError(f"metrics.json says {declared} scenes but per_scene.jsonl has {len(recs)}, {d}")
+    b_lines, o_lines, paired_by = _pair(base, other, *sides)
+    rates, continuous = {}, {}  # section -> key -> RateComparison / MeanComparison
+    plan = [(s, s, RATE_KEYS, CONTINUOUS_KEYS) for s in SECTIONS]
+    if all(any(isinstance(x.get(SAMPLES), dict) for x in side) for side in (b_lines, o_lines)):
+        extra = sorted({k for x in b_lines + o_lines for k in (x.get(SAMPLES) or {}) if k not in SAMPLE_KEYS + ("k",)})
+        plan.append((SAMPLES, SAMPLES_SECTION, (), SAMPLE_KEYS + tuple(extra)))
+    for source, section, rate_keys, mean_keys in plan:
+        for key in rate_keys + mean_keys:
+            (bv, bok), (ov, ook) = _column(b_lines, source, key), _column(o_lines, source, key)
+            ok = bok & ook
+            if not ok.any():
+                continue
+            if key in rate_keys:
+                try:
+                    rates.setdefault(section, {})[key] = paired_rate(bv, ov, ok)
+                except ValueError as e:
+                    raise CompareError(f"{e}, {source}.{key}") from None
+            else:
+                continuous.setdefault(section, {})[key] = paired_mean(bv, ov, ok, seed, resamples)
+    return Comparison(str(base), str(other), len(b_lines), paired_by, seed, resamples, rates, continuous)
+
+
+def verdict_checks(comparison) -> dict[str, bool]:
+    """Each claim of DESIGN.md's "Claims", on a Comparison or a loaded compare.json: key -> whether it holds."""
+    d = dataclasses.asdict(comparison) if isinstance(comparison, Comparison) else comparison
+    rates = d.get("rates", {}).get(VERDICT_SECTION, {})
+    checks = {}
+    for key in VERDICT_RATES:
+        r = rates.get(key)
+        checks[key] = bool(r) and r["fixed"] > r["broken"] and r["mcnemar_p"] < VERDICT_MAX_P
+    ade = d.get("continuous", {}).get(VERDICT_SECTION, {}).get(VERDICT_ADE_KEY) or {}
+    ci = ade.get("relative_ci")
+    checks[VERDICT_ADE_KEY] = ci is not None and ci[1] is not None and ci[1] <= VERDICT_MAX_ADE_RELATIVE
+    return checks
+
+
+def verdict(comparison) -> str:
+    """HOLDS when overlap and off-road rates fall with McNemar p < VERDICT_MAX_P (open loop) and ADE@8s's
+    relative-change interval ends at or below +VERDICT_MAX_ADE_RELATIVE; else NOT_SHOWN."""
+    return HOLDS if all(verdict_checks(comparison).values()) else NOT_SHOWN
+
+
+def _num(x, percent: bool = False) -> str:
+    return "—" if x is None else f"{100 * x:+.1f} %" if percent else f"{x:.4f}"
+
+
+def _ci(ci, scale: float = 100.0, fmt: str = "+.1f") -> str:
+    return "" if ci is None else f" [{scale * ci[0]:{fmt}}, {scale * ci[1]:{fmt}}]"
+
+
+def to_markdown(comparison: Comparison) -> str:
+    """compare.md: the rates table, the continuous table and the verdict."""
+    c = comparison
+    lines = [f"## {c.other} vs {c.base}: {c.num_scenes} scenes paired by {', '.join(c.paired_by)}", "",
+             "Rates (share of scenes that fail). Relative change = other / base - 1, 95 % CI by the delta method; "
+             "fixed = base failed, other passed; broken = base passed, other failed; exact McNemar p.", "",
+             "| section | metric | n | base | other | Δ | relative change [95 % CI] | fixed | broken | McNemar p |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for section, table in c.rates.items():
+        for key, r in table.items():
+            lines.append(f"| {TITLES[section]} | {key} | {r.n} | {_num(r.base_rate)} | {_num(r.other_rate)} | "
+                         f"{_num(r.difference)} | {_num(r.relative_change, True)}{_ci(r.relative_ci)} | {r.fixed} | "
+                         f"{r.broken} | {r.mcnemar_p:.3g} |")
+    lines += ["", f"Continuous metrics (paired means). 95 % paired bootstrap CI over scenes, {c.resamples} resamples, "
+              f"seed {c.seed}.", "",
+              "| section | metric | n | base | other | Δ [95 % CI] | relative change [95 % CI] |",
+              "|---|---|---:|---:|---:|---:|---:|"]
+    for section, table in c.continuous.items():
+        for key, m in table.items():
+            lines.append(f"| {TITLES[section]} | {key} | {m.n} | {_num(m.base_mean)} | {_num(m.other_mean)} | "
+                         f"{_num(m.difference)}{_ci(m.difference_ci, 1.0, '.4f')} | "
+                         f"{_num(m.relative_change, True)}{_ci(m.relative_ci)} |")
+    checks = verdict_checks(c)
+    said = [f"{key} {'falls' if checks[key] else 'not shown to fall'} with p < {VERDICT_MAX_P}" for key in VERDICT_RATES]
+    said.append(f"{VERDICT_ADE_KEY}'s interval {'ends' if checks[VERDICT_ADE_KEY] else 'not shown to end'} at or below "
+                f"{100 * VERDICT_MAX_ADE_RELATIVE:+.0f} %")
+    lines += ["", f"**Verdict ({TITLES[VERDICT_SECTION]}): {verdict(c)}** — {'; '.join(said)}."]
+    return "\n".join(lines) + "\n"
+
+
+def write_outputs(comparison: Comparison, out: Path) -> None:
+    """out/compare.json (atomically) and out/compare.md."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / "compare.json.tmp"
+    tmp.write_text(json.dumps(comparison.to_json(), indent=2) + "\n")
+    tmp.replace(out / "compare.json")
+    (out / "compare.md").write_text(to_markdown(comparison))
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m sim.compare", description=__doc__.splitlines()[0])
+    p.add_argument("base", type=Path, help="the baseline eval directory (metrics.json + per_scene.jsonl), e.g. SFT's")
+    p.add_argument("other", type=Path, help="the eval directory judged against BASE, on the same scenes")
+    p.add_argument("--out", type=Path, default=None,
+                   help="directory to write compare.json and compare.md into (default: OTHER)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap's numpy Generator (default: 0)")
+    p.add_argument("--resamples", type=int, default=MIN_RESAMPLES,
+                   help=f"bootstrap resamples per continuous metric, at least {MIN_RESAMPLES} (default: {MIN_RESAMPLES})")
+    p.add_argument("--debug", action="store_true", help="on an error, show the traceback")
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    out = args.out if args.out is not None else args.other
+    try:
+        comparison = compare_dirs(args.base, args.other, seed=args.seed, resamples=args.resamples)
+        write_outputs(comparison, out)
+    except (CompareError, OSError) as e:
+        if args.debug:
+            raise
+        what = e if isinstance(e, CompareError) else f"cannot write ({e.strerror}), {e.filename or out}"
+        print(f"error: {what}", file=sys.stderr)
+        return 2
+    print(to_markdown(comparison), end="")
+    print(f"wrote {out / 'compare.json'} and {out / 'compare.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
