@@ -7,6 +7,7 @@ import signal
 import sys
 
 from magnified.config import add_config_args, config_from_args
+from actors.actor import actor_main
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -20,7 +21,6 @@ def main(argv: list[str] | None = None) -> int:
     n = args.n or cfg.actor.num_actors
     scenes = args.scenes or cfg.data.train_glob
     run = args.run or cfg.transport.run
-    from actors.actor import actor_main
 
     ctx = mp.get_context("spawn")  # torch and zenoh do not survive fork
     procs = [ctx.Process(target=actor_main, args=(i, n, cfg, scenes, run), name=f"actor{i}") for i in range(n)]

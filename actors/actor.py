@@ -15,7 +15,9 @@ from magnified.policy.planner import ModelPlanner
 from magnified.rl.rewards import Reward
 from magnified.rl.scoring import collect_rollouts
 from magnified.transport.endpoints import ActorEndpoint, WeightsRefused, open_session, resolve_run
-from magnified.io.weights import policy_from_weights, unpack_weights
+from magnified.io.weights import unpack_weights
+from magnified.policy.loading import policy_from_weights
+from sim.scenes.womd import SceneDataset
 
 log = logging.getLogger("actors")
 
@@ -43,12 +45,13 @@ class Actor:
         """Fetch, verify and load the learner's latest weights."""
         version, blob = self.endpoint.pull_weights()
         if self.planner is None:
-            policy, tokenizer, wcfg, _ = policy_from_weights(blob, device="cpu")
+            loaded = policy_from_weights(blob, device="cpu")
+            policy, tokenizer, wcfg = loaded.policy, loaded.tokenizer, loaded.cfg
             # Model inputs, sampling temperature and the reward follow the learner's config.
             self.planner = ModelPlanner(policy, tokenizer, wcfg)
             self.reward = Reward(wcfg.reward)
         else:
-            state, _, _, _ = unpack_weights(blob)
+            state = unpack_weights(blob).state
             load_state_tensors(self.planner.policy, state)
         self.version = version
 
@@ -128,7 +131,6 @@ class Actor:
 
 def actor_main(index: int, count: int, cfg: Config, scenes: str, run: str) -> None:
     """Entry point of actor process `index` of `count` (run under multiprocessing spawn)."""
-    from sim.scenes.womd import SceneDataset
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s", datefmt="%H:%M:%S")
     torch.set_num_threads(1)

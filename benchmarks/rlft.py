@@ -23,6 +23,14 @@ import torch  # noqa: E402
 from magnified.io.checkpoint import latest_checkpoint, load_checkpoint  # noqa: E402
 from magnified.config import load_config  # noqa: E402
 from experiments.launch import child_env as launch_env, free_port, loopback_args  # noqa: E402
+from magnified.io.archive import iter_archive
+from magnified.rl.batch import rollouts_to_batch
+from magnified.rl.update import RLFTLearner, frozen_copy, reset_value_head
+from magnified.config import rlft_config
+from magnified.policy.planner import ModelPlanner
+from magnified.rl.rewards import Reward
+from magnified.rl.scoring import collect_rollouts
+from sim.scenes.womd import SceneDataset
 
 TINY = ROOT / "configs" / "tiny.toml"
 DEFAULT_SCENES = ROOT / "data" / "synthetic" / "train"
@@ -78,7 +86,6 @@ def stop_tree(proc: subprocess.Popen) -> None:
 def distributed_run(config: str, ckpt: Path, scenes: str, n_actors: int, steps: int, warmup: int,
                     tmp: Path, timeout_s: float) -> dict:
     """One learner + `n_actors` actor processes over loopback Zenoh until the learner's --max-steps."""
-    from magnified.io.archive import iter_archive
 
     port, out = free_port(), tmp / f"rlft_{n_actors}actor"
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -167,17 +174,12 @@ def distributed_run(config: str, ckpt: Path, scenes: str, n_actors: int, steps: 
 
 def time_split(config: str, ckpt: Path, scenes: str, steps: int) -> dict:
     """Mean time per phase of RLFTLearner.step at rl.batch_size, on rollouts sampled in-process."""
-    from magnified.rl.update import RLFTLearner, frozen_copy, reset_value_head, rollouts_to_batch
-    from learner.rlft import rlft_config
-    from magnified.policy.planner import ModelPlanner
-    from magnified.rl.rewards import Reward
-    from magnified.rl.scoring import collect_rollouts
-    from sim.scenes.womd import SceneDataset
 
-    policy, tokenizer, ckpt_cfg, _ = load_checkpoint(ckpt)  # on the device the learner picks (CUDA, else CPU)
+    loaded = load_checkpoint(ckpt)  # on the device the learner picks (CUDA, else CPU)
+    policy, tokenizer, ckpt_cfg = loaded.policy, loaded.tokenizer, loaded.cfg
     cfg = rlft_config(ckpt_cfg, load_config(config))  # as the learner process builds it
     reset_value_head(policy)
-    reference = frozen_copy(load_checkpoint(ckpt, device=policy.device)[0])
+    reference = frozen_copy(load_checkpoint(ckpt, device=policy.device).policy)
     b, per_scene = cfg.rl.batch_size, cfg.actor.samples_per_scene
     dataset = SceneDataset(scenes)
     picks = [i % len(dataset) for i in range(math.ceil(b / per_scene))]

@@ -15,6 +15,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script 
 from magnified.types.scene import FeatureKind, MapFeature, Roadgraph, Scene, Tracks  # noqa: E402
 from sim.scenes.tfrecord import iter_records  # noqa: E402
 from sim.scenes.womd import iter_scenes, write_scenes  # noqa: E402
+from sim.scenes.synthetic.generate import generate_scenes
 
 MB = 1e6
 
@@ -115,7 +116,6 @@ def main(argv: list[str] | None = None) -> None:
 def bench_generator(num_scenes: int = 60, seed: int = 0) -> dict:
     """Synthetic generator scenes/s (sim.scenes.synthetic.generate.generate_scenes, checks and retries included), against
     encoding and writing the same scenes as a Scenario TFRecord shard (sim.scenes.womd.write_scenes)."""
-    from sim.scenes.synthetic.generate import generate_scenes
 
     next(iter(generate_scenes(1, seed + 1)))  # warm imports and caches outside the timing
     start = time.perf_counter()

@@ -17,9 +17,13 @@ import numpy as np  # noqa: E402
 
 from magnified.config import load_config  # noqa: E402
 from sim import simulator  # noqa: E402
-from sim.eval.closed_loop import EvalSettings, Timing, closed_loop_record, evaluate_batch  # noqa: E402
+from sim.eval.closed_loop import EvalSettings, Timing, evaluate_batch  # noqa: E402
+from sim.eval.results import closed_loop_record
 from sim.scenes.highway.adapter import make_env, record_episode  # noqa: E402
 from sim.eval.baselines import make_planner  # noqa: E402
+from magnified.io.checkpoint import checkpoint_dir, save_checkpoint
+from magnified.policy.registry import build_policy
+from magnified.inputs.tokenizer import build_tokenizer
 
 ENV_ID = "highway-v0"
 
@@ -79,9 +83,6 @@ def model_checkpoint(tmp: str, cfg) -> str:
     """An untrained checkpoint of the default model (for the policy's share of the time; not its skill)."""
     import torch
 
-    from magnified.io.checkpoint import checkpoint_dir, save_checkpoint
-    from magnified.policy.base import build_policy
-    from magnified.inputs.tokenizer import build_tokenizer
 
     torch.set_num_threads(1)
     tok = build_tokenizer(cfg.tokenizer)

@@ -9,7 +9,8 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from magnified.config import load_config
-from magnified.policy.base import build_policy, sft_loss
+from magnified.policy.base import sft_loss
+from magnified.policy.registry import build_policy
 from magnified.inputs.tokenizer import build_tokenizer
 
 

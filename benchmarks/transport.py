@@ -23,6 +23,10 @@ import zenoh  # noqa: E402
 from magnified.config import TransportConfig  # noqa: E402
 from magnified.io.rollout import RolloutLimits, decode_rollouts, encode_rollouts, example_rollout  # noqa: E402
 from magnified.transport.endpoints import ActorEndpoint, LearnerEndpoint, open_session  # noqa: E402
+from magnified.config import load_config
+from magnified.policy.registry import build_policy
+from magnified.inputs.tokenizer import build_tokenizer
+from magnified.io.weights import pack_weights
 
 RUN = "bench"
 _QOS = dict(congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
@@ -210,10 +214,6 @@ def tcp_pull(mb: float, repeats: int) -> list[float]:
 
 def default_model_mb() -> float:
     """Size of the default config's policy as pack_weights bytes [MB]."""
-    from magnified.config import load_config
-    from magnified.policy.base import build_policy
-    from magnified.inputs.tokenizer import build_tokenizer
-    from magnified.io.weights import pack_weights
 
     cfg = load_config()
     tokenizer = build_tokenizer(cfg.tokenizer)

@@ -7,7 +7,7 @@ import math
 from pathlib import Path
 
 from experiments.report import IMITATION_COLUMNS, PLANNING_COLUMNS, decoding, replan_period
-from experiments.reproduce import (ABLATION_COLUMNS, ALPHA_SWEEP, DEFAULT_ALPHA, DEFAULT_RLFT, LEVEL_SWEEP, NO_REWARD,
+from experiments.grid import (ABLATION_COLUMNS, ALPHA_SWEEP, DEFAULT_ALPHA, DEFAULT_RLFT, LEVEL_SWEEP, NO_REWARD,
                                  RLFT_VARIANTS, SFT_LABELS, SFT_VARIANTS, W_O_SWEEP, eval_dir)
 
 

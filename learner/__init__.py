@@ -1,0 +1,2 @@
+"""The learner process: SFT from logs, and RLFT fed by actors over Zenoh (intake, staleness, updates, weight
+publishing, checkpoints, archives), or serial with the actor in-process. `python -m learner`."""

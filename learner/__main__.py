@@ -5,6 +5,10 @@ import argparse
 import sys
 
 from magnified.config import ConfigError, add_config_args, config_from_args, describe
+from learner.sft import main as sft_main
+from magnified.io.checkpoint import CheckpointError
+from magnified.io.checkpoint import latest_checkpoint
+import learner.rlft
 
 SFT_RUN = "runs/sft"
 NO_SFT_CHECKPOINT = f"""no SFT checkpoint under {SFT_RUN}/checkpoints, and RLFT starts from one. Make one first:
@@ -41,15 +45,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if args.stage == "sft":
-        from learner.sft import main as sft_main
-        from magnified.io.checkpoint import CheckpointError
         args.out = args.out or SFT_RUN
         try:
             return sft_main(args, cfg)
         except (CheckpointError, FileNotFoundError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
-    from magnified.io.checkpoint import latest_checkpoint
     if args.init is None and not args.resume:
         newest = latest_checkpoint(SFT_RUN)
         if newest is None:
@@ -57,7 +58,6 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         args.init = str(newest)
     args.out = args.out or "runs/rlft"
-    import learner.rlft
     return learner.rlft.main(args, cfg)
 
 

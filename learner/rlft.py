@@ -13,13 +13,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from magnified.rl.update import RLFTLearner, frozen_copy, reset_value_head, rollouts_to_batch
+from magnified.rl.batch import rollouts_to_batch
+from magnified.rl.update import RLFTLearner, frozen_copy, reset_value_head
 from magnified.io.archive import ArchiveWriter
 from magnified.io.checkpoint import (checkpoint_dir, latest_checkpoint, load_checkpoint, load_optimizer_state,
                                   read_state, save_checkpoint)
-from magnified.config import Config, to_dict
+from magnified.config import Config, rlft_config, to_dict
 from magnified.io.rollout import RolloutData
 from magnified.io.weights import pack_weights
+from magnified.io.rollout import RolloutLimits
+from magnified.transport.endpoints import LearnerEndpoint, open_session
+from learner.serial import SerialEndpoint
+from sim.scenes.womd import SceneDataset
 
 log = logging.getLogger("learner")
 PROGRESS_FILE = "progress.jsonl"  # RUN/progress.jsonl: one JSON line per training step
@@ -27,12 +32,6 @@ PROGRESS_FILE = "progress.jsonl"  # RUN/progress.jsonl: one JSON line per traini
 
 class NoCheckpoint(SystemExit):
     pass
-
-
-def rlft_config(ckpt_cfg: Config, cli_cfg: Config) -> Config:
-    """Model inputs come from the SFT checkpoint; RL, reward, transport, actors and eval from the command."""
-    return dataclasses.replace(ckpt_cfg, rl=cli_cfg.rl, reward=cli_cfg.reward, transport=cli_cfg.transport,
-                               actor=cli_cfg.actor, eval=cli_cfg.eval, data=cli_cfg.data)
 
 
 def find_init(init: str | None, sft_dir: str = "runs/sft") -> Path:
@@ -87,7 +86,8 @@ class RLFTWorker:
         self.out = out
         self.run = cfg.transport.run or out.name
         resume_from = latest_checkpoint(out) if resume else None
-        policy, self.tokenizer, ckpt_cfg, _ = load_checkpoint(resume_from or init)
+        loaded = load_checkpoint(resume_from or init)
+        policy, self.tokenizer, ckpt_cfg = loaded.policy, loaded.tokenizer, loaded.cfg
         self.cfg = rlft_config(ckpt_cfg, cfg)
         self.init = init
         if resume_from is not None:
@@ -99,7 +99,7 @@ class RLFTWorker:
         else:
             reset_value_head(policy)
             step, self.version = 0, 0
-        reference, _, _, _ = load_checkpoint(self.init, device=policy.device)
+        reference = load_checkpoint(self.init, device=policy.device).policy
         self.learner = RLFTLearner(policy, frozen_copy(reference), self.cfg, step=step)
         if resume_from is not None and (Path(resume_from) / "optimizer.safetensors").exists():
             load_optimizer_state(resume_from, self.learner.optimizer)
@@ -226,8 +226,6 @@ def main(args, cli_cfg: Config) -> int:
     """`python -m learner --stage rlft`: serve the actors and train."""
     from torch.utils.tensorboard import SummaryWriter
 
-    from magnified.io.rollout import RolloutLimits
-    from magnified.transport.endpoints import LearnerEndpoint, open_session
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s", datefmt="%H:%M:%S")
     out = Path(args.out or "runs/rlft")
@@ -246,8 +244,6 @@ def main(args, cli_cfg: Config) -> int:
     limits = RolloutLimits.from_config(worker.cfg, worker.tokenizer.vocab_size)
     with contextlib.ExitStack() as stack:
         if getattr(args, "serial", False):
-            from learner.serial import SerialEndpoint
-            from sim.scenes.womd import SceneDataset
 
             log.info("run %r: serial learner (actor in this process), init %s", worker.run, worker.init)
             endpoint = stack.enter_context(SerialEndpoint(worker, SceneDataset(args.scenes or worker.cfg.data.train_glob)))

@@ -18,6 +18,7 @@ from magnified.policy.planner import ModelPlanner
 from magnified.rl.rewards import Reward
 from magnified.io.rollout import RolloutData
 from magnified.rl.scoring import collect_rollouts
+from magnified.transport.endpoints import IntakeStats
 
 ACTOR_ID = "serial"
 
@@ -69,7 +70,6 @@ class SerialEndpoint:
 
     def stats(self):
         """The intake counters of the network endpoint: everything made here is accepted."""
-        from magnified.transport.endpoints import IntakeStats
 
         return IntakeStats(messages=0, bytes=0, accepted=self.made, rejected={}, dropped_full=0, queue_depth=0,
                            per_actor={ACTOR_ID: self.made})

@@ -20,12 +20,15 @@ from magnified.io.checkpoint import (CheckpointError, checkpoint_dir, latest_che
 from magnified.config import Config, SFTConfig
 from magnified.inputs.example import collate, make_example
 from magnified.metrics.planning import ade_fde, logged_future
-from magnified.policy.base import Policy, build_policy, pick_device, sft_loss
+from magnified.policy.base import Policy, pick_device, sft_loss
+from magnified.policy.registry import build_policy
 from magnified.types.route import with_route
 from magnified.types.scene import Scene
 from magnified.inputs.tokenizer import build_tokenizer
 from magnified.policy.planner import ModelPlanner
 from magnified.inputs.codec import upsample
+from sim.eval.baselines import ConstantVelocityPlanner
+from sim.scenes.womd import SceneDataset
 
 EVAL_KEYS = ("ade_3s", "ade_5s", "ade_8s", "fde_3s", "fde_5s", "fde_8s", "parse_failure_rate")
 
@@ -162,7 +165,6 @@ def plan_greedy(policy: Policy, tokenizer: Any, cfg: Config, scenes: list[Scene]
 
 def constant_velocity_plans(scenes: list[Scene], cfg: Config) -> list[np.ndarray]:
     """The constant-velocity baseline at output_hz (sim.eval.baselines, the evaluator's own baseline)."""
-    from sim.eval.baselines import ConstantVelocityPlanner
     return [r.xy for r in ConstantVelocityPlanner(cfg).plan(scenes)]
 
 
@@ -239,7 +241,6 @@ def make_optimizer(policy: torch.nn.Module, sft: SFTConfig) -> torch.optim.AdamW
 
 
 def _load_eval_scenes(glob: str, cfg: Config) -> list[Scene]:
-    from sim.scenes.womd import SceneDataset
     if cfg.sft.eval_scenes <= 0 or not glob:
         return []
     data = SceneDataset(glob, skip_bad=cfg.data.skip_bad_records)
@@ -253,7 +254,6 @@ def train_sft(cfg: Config, scenes_glob: str, out_dir: str | Path, eval_glob: str
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
-    from sim.scenes.womd import SceneDataset
 
     t_start = time.time()
     out = Path(out_dir)
@@ -265,11 +265,13 @@ def train_sft(cfg: Config, scenes_glob: str, out_dir: str | Path, eval_glob: str
     if resume and resume_from is None:
         raise CheckpointError(f"--resume: no checkpoint under {out / 'checkpoints'}; run without --resume to start")
     if resume_from is not None:
-        policy, tokenizer, ckpt_cfg, saved = load_checkpoint(resume_from, device=device)
+        loaded = load_checkpoint(resume_from, device=device)
+        policy, tokenizer, ckpt_cfg, saved = loaded.policy, loaded.tokenizer, loaded.cfg, loaded.state
         cfg = dataclasses.replace(ckpt_cfg, sft=cfg.sft, data=cfg.data)  # the model and inputs stay the checkpoint's
         state = {"step": int(saved["step"]), "samples_seen": int(saved["data_position"]["samples_seen"])}
     elif init:
-        policy, tokenizer, _, _ = load_checkpoint(init, device=device)
+        loaded = load_checkpoint(init, device=device)
+        policy, tokenizer = loaded.policy, loaded.tokenizer
     else:
         torch.manual_seed(cfg.sft.seed)
         tokenizer = build_tokenizer(cfg.tokenizer)

@@ -342,3 +342,9 @@ def add_config_args(parser: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> Config:
     return load_config(args.config, args.overrides)
+
+
+def rlft_config(ckpt_cfg: Config, cli_cfg: Config) -> Config:
+    """Model inputs come from the SFT checkpoint; RL, reward, transport, actors, eval and data from the command."""
+    return dataclasses.replace(ckpt_cfg, rl=cli_cfg.rl, reward=cli_cfg.reward, transport=cli_cfg.transport,
+                               actor=cli_cfg.actor, eval=cli_cfg.eval, data=cli_cfg.data)

@@ -22,6 +22,7 @@ import psutil
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from experiments.launch import child_env, free_port, loopback_args  # noqa: E402
+from magnified.io.checkpoint import latest_checkpoint
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -148,7 +149,6 @@ class Soak:
 
 def prepare(args: argparse.Namespace, out: Path) -> Path:
     """Scenes of the soak's own and a 2-step SFT checkpoint to start RLFT from; returns the checkpoint."""
-    from magnified.io.checkpoint import latest_checkpoint
 
     for split, n, seed in (("train", args.num_scenes, 1), ("eval", 4, 2)):
         if not (out / "data" / split).is_dir():

@@ -17,8 +17,15 @@ import time
 from pathlib import Path
 
 from magnified.config import Config, ConfigError, add_config_args, config_from_args, to_dict
-from sim.eval.closed_loop import EvalSettings, SceneResult, Timing, evaluate_batch, summarize
+from sim.eval.closed_loop import EvalSettings, Timing, evaluate_batch
+from sim.eval.results import SceneResult, summarize
 from sim.eval.baselines import POLICIES, make_planner, policy_name
+from magnified.io.checkpoint import latest_checkpoint
+from sim.scenes.womd import SceneDataset
+from sim.eval.highway_live import evaluate_highway
+from sim.eval import outputs as eval_report, video as vid
+from sim.eval.outputs import table
+from sim.eval.results import Summary
 
 DEFAULT_RUN = "runs/rlft"  # the newest RLFT checkpoint is evaluated when --policy is not given
 LIVE_HIGHWAY = "highway:"  # --scenes highway:ENV_ID runs live highway-env episodes (sim.eval.highway_live)
@@ -51,7 +58,6 @@ def resolve_config(args: argparse.Namespace) -> Config:
 
 
 def default_policy() -> str:
-    from magnified.io.checkpoint import latest_checkpoint
 
     ckpt = latest_checkpoint(DEFAULT_RUN)
     if ckpt is None:
@@ -72,7 +78,6 @@ _WORKER: dict = {}
 def _worker_init(policy: str, cfg: Config, scenes_spec: str) -> None:
     import torch
 
-    from sim.scenes.womd import SceneDataset
 
     torch.set_num_threads(1)
     _WORKER.update(planner=make_planner(policy, cfg), dataset=SceneDataset(scenes_spec, skip_bad=cfg.data.skip_bad_records),
@@ -89,10 +94,8 @@ def run(policy: str, scenes_spec: str, cfg: Config, video: int = 0, progress: bo
     """Evaluate `policy` on the scenes; returns per-scene results in scene order and the time split."""
     from tqdm import tqdm
 
-    from sim.scenes.womd import SceneDataset
 
     if scenes_spec.startswith(LIVE_HIGHWAY):
-        from sim.eval.highway_live import evaluate_highway
 
         n = cfg.eval.num_scenes if cfg.eval.num_scenes > 0 else cfg.data.num_eval_scenes
         env_id = scenes_spec[len(LIVE_HIGHWAY):] or cfg.data.highway_env
@@ -128,7 +131,6 @@ def run(policy: str, scenes_spec: str, cfg: Config, video: int = 0, progress: bo
 def write_outputs(out: Path, results: list[SceneResult], timing: Timing, cfg: Config, policy: str,
                   scenes_spec: str, video: int) -> dict:
     """metrics.json, per_scene.jsonl, timing.json, the two plots, and MP4 + MCAP for the first `video` scenes."""
-    from sim.eval import outputs as eval_report, video as vid
 
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(results)
@@ -172,8 +174,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     metrics = write_outputs(out, results, timing, cfg, policy, scenes, max(args.video, 0))
-    from sim.eval.outputs import table
-    from sim.eval.closed_loop import Summary
 
     print(table(Summary(metrics["open_loop"], metrics["closed_loop"], metrics["compounding"])))
     total = time.perf_counter() - t0

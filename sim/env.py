@@ -1,6 +1,7 @@
 """Gymnasium env `magnified/LogReplay-v0`: drive a log scene by 8 s plans, rewarded -overlap and -off-road."""
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, Sequence
 
 import gymnasium as gym
@@ -8,14 +9,17 @@ import numpy as np
 from gymnasium import spaces
 
 from magnified.config import Config, load_config
-from magnified.metrics.geometry import box_corners
-from magnified.metrics.planning import road_edge_index, score_plans_against
 from magnified.inputs.raster import render as render_raster
+from magnified.metrics.planning import road_edge_index, score_plans_against
+from magnified.policy.base import PlanResult
+from magnified.rl.rewards import Reward, WaypointCosts, waypoint_costs
 from magnified.types.route import sample_route
-from magnified.types.scene import Frame, Scene
-from magnified.inputs.codec import upsample
+from magnified.types.scene import Scene
 from sim import simulator
-from sim.dynamics import get_dynamics
+from sim.eval.closed_loop import EvalSettings, LogReplayWorld, plan_to_world
+from sim.eval.results import executed_boxes
+from sim.eval.video import draw_frame
+from sim.scenes.womd import SceneDataset
 
 ENV_ID = "magnified/LogReplay-v0"
 MAX_AGENTS = 32  # agent rows in the observation (nearest first)
@@ -34,9 +38,12 @@ class LogReplayEnv(gym.Env):
       route         (R, 2) float32 [m] route points (prompt.num_route_points at prompt.route_interval)
       route_valid   (R,) int8
     Action: (N, 2) float32 waypoints [m] in that frame at trajectory.output_hz (the model's 8 s plan).
-    Each step executes the first `replan_every` 10 Hz steps of the plan through the ego dynamics;
-    the reward sums r_t = -(1 - w_o) c_t - w_o I_t over them (c_t overlapping agents, I_t off-road),
-    and info holds both terms. The episode is truncated after the 80 simulated steps.
+    Each step executes the first `replan_every` 10 Hz steps of the plan through the ego dynamics, as the
+    evaluator's re-plan loop does (sim.eval.closed_loop.LogReplayWorld). The reward is
+    magnified.rl.rewards.Reward of the config's reward section summed over those steps: by default
+    r_t = -(1 - w_o) c_t - w_o I_t (c_t overlapping agents, I_t off-road), with reward.scale and the
+    optional terms applied. info holds the overlap and off-road totals and each term's reward.
+    The episode is truncated after the 80 simulated steps.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -46,15 +53,15 @@ class LogReplayEnv(gym.Env):
                  render_mode: str | None = None):
         self.cfg = config if isinstance(config, Config) else load_config(config)
         if scenes is None or isinstance(scenes, str):
-            from sim.scenes.womd import SceneDataset
-
             scenes = SceneDataset(scenes or self.cfg.data.eval_glob)
         if len(scenes) == 0:
             raise ValueError("LogReplayEnv needs at least one scene")
         self.scenes = scenes
-        self.agents = agents or self.cfg.eval.agents
-        self.dynamics = get_dynamics(dynamics or self.cfg.eval.dynamics)
-        self.replan_every = int(replan_every or self.cfg.eval.replan_every)
+        self.settings = dataclasses.replace(EvalSettings.from_config(self.cfg), agents=agents or self.cfg.eval.agents,
+                                            dynamics=dynamics or self.cfg.eval.dynamics,
+                                            replan_every=int(replan_every or self.cfg.eval.replan_every))
+        self.replan_every = self.settings.replan_every
+        self.reward = Reward(self.cfg.reward)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', not {render_mode!r}")
         self.render_mode = render_mode
@@ -65,13 +72,18 @@ class LogReplayEnv(gym.Env):
             "agents": box(MAX_AGENTS, 6), "agents_valid": spaces.MultiBinary(MAX_AGENTS),
             "route": box(r, 2), "route_valid": spaces.MultiBinary(r)})
         self.action_space = spaces.Box(-PLAN_BOUND_M, PLAN_BOUND_M, (n, 2), np.float32)
-        self.state: simulator.SimState | None = None
+        self.world: LogReplayWorld | None = None
+        self._scene: Scene | None = None  # the last observation (its ego frame places the next plan)
         self._plans: list = []
+
+    @property
+    def state(self) -> simulator.SimState | None:
+        return None if self.world is None else self.world.states[0]
 
     # ------------------------------------------------------------------ observation
 
     def _observation(self) -> dict[str, np.ndarray]:
-        scene = simulator.observe(self.state)
+        scene = self._scene = simulator.observe(self.state)
         frame, t, sdc = scene.ego_frame(), scene.current_time_index, scene.sdc_index
         tr = scene.tracks.in_frame(frame)
         ego = np.array([float(np.hypot(tr.vx[sdc, t], tr.vy[sdc, t])), tr.vx[sdc, t], tr.vy[sdc, t], tr.length[sdc, t]])
@@ -97,47 +109,47 @@ class LogReplayEnv(gym.Env):
         super().reset(seed=seed)
         options = options or {}
         index = int(options["scene_index"]) if "scene_index" in options else int(self.np_random.integers(len(self.scenes)))
-        self.state = simulator.reset(self.scenes[index], self.agents, simulator.HORIZON_STEPS, 1.0 / self.cfg.trajectory.sim_hz)
+        self.world = LogReplayWorld([self.scenes[index]], self.settings)
         self._plans = []
         return self._observation(), {"scene_index": index, "scenario_id": self.state.log.scenario_id}
 
     def step(self, action):
-        if self.state is None:
+        if self.world is None:
             raise RuntimeError("call reset() before step()")
-        st, traj = self.state, self.cfg.trajectory
-        plan = np.asarray(action, np.float64).reshape(-1, 2)  # (N, 2) ego frame
-        plan10 = upsample(plan, traj.output_hz, traj.sim_hz)  # (M, 2)
-        n = min(self.replan_every, st.end - st.timestep)
-        if len(plan10) < n:
-            plan10 = np.concatenate([plan10, np.repeat(plan10[-1:] if len(plan10) else np.zeros((1, 2)), n - len(plan10), 0)])
-        pose = st.ego_pose()
-        world = Frame((float(pose[0]), float(pose[1])), float(pose[2])).to_world(plan10)  # (M, 2) world frame
-        self._plans.append((st.timestep - st.start, world))
-        rollout = self.dynamics(world[None, :n], pose[None], st.dt)
-        overlap, offroad = np.zeros(n), np.zeros(n)
-        edges = road_edge_index(st.log.roadgraph)
-        sdc = st.sdc
-        others = np.flatnonzero(np.arange(st.x.shape[0]) != sdc)
-        size = (float(st.length[sdc, st.start]), float(st.width[sdc, st.start]))
-        for j in range(n):
-            st = simulator.step(st, rollout.pose(j)[0])
-            t = st.timestep
-            corners = box_corners(st.x[others, t], st.y[others, t], st.heading[others, t],
-                                  st.length[others, t], st.width[others, t])[:, None]  # (A-1, 1, 4, 2)
-            costs = score_plans_against(np.array([[[st.x[sdc, t], st.y[sdc, t]]]]), np.array([[st.heading[sdc, t]]]),
-                                        size, corners, st.valid[others, t][:, None], edges)
-            overlap[j], offroad[j] = float(costs.overlap[0, 0]), float(costs.offroad[0, 0])
-        self.state = st
-        w_o = self.cfg.reward.w_o
-        reward = float(-(1.0 - w_o) * overlap.sum() - w_o * offroad.sum())
-        info = {"overlap": float(overlap.sum()), "offroad": float(offroad.sum()), "timestep": st.timestep}
-        return self._observation(), reward, False, bool(st.done), info
+        traj = self.cfg.trajectory
+        xy = np.asarray(action, np.float64).reshape(-1, 2)  # (N, 2) ego frame at output_hz
+        plan = PlanResult(xy=xy, hz=traj.output_hz, num_parsed=len(xy), parse_ok=True)
+        before = self.state
+        plan_world, _ = plan_to_world(plan, self._scene, self.settings)  # (H, 2) world frame at sim_hz
+        n = min(self.replan_every, before.end - before.timestep)
+        self._plans.append((before.timestep - before.start, plan_world))
+        self.world.execute([plan_world], n)
+        terms = self.reward.waypoint_rewards(self._executed_costs(before, n))  # one term row per 10 Hz step
+        st = self.state
+        info = {"overlap": float(self._last_costs.overlap.sum()), "offroad": float(self._last_costs.offroad.sum()),
+                "timestep": st.timestep, **{f"reward_{k}": float(v.sum()) for k, v in terms.terms.items()}}
+        return self._observation(), float(terms.total.sum()), False, bool(st.done), info
+
+    def _executed_costs(self, before: simulator.SimState, n: int) -> WaypointCosts:
+        """The costs of the n steps just driven, each 10 Hz step a 'waypoint' of the reward's terms."""
+        st = self.state
+        ego_xy, ego_heading, corners, valid = executed_boxes(st)
+        sdc, t0 = st.sdc, st.start
+        size = (float(st.length[sdc, t0]), float(st.width[sdc, t0]))
+        costs = score_plans_against(ego_xy[None, -n:], ego_heading[None, -n:], size, corners[:, -n:], valid[:, -n:],
+                                    road_edge_index(st.log.roadgraph))  # (1, n)
+        pose = before.ego_pose()  # x, y, heading, speed before the segment
+        route = st.log.route
+        wc = waypoint_costs(costs, 0, 1, plan_10hz=ego_xy[-n:], dt=st.dt,
+                            route_xy=None if route is None else route.xy,
+                            route_valid=None if route is None else route.valid,
+                            initial_speed=float(pose[3]), initial_heading=float(pose[2]), origin_xy=pose[:2])
+        self._last_costs = wc
+        return wc
 
     def render(self):
         if self.render_mode != "rgb_array" or self.state is None:
             return None
-        from sim.eval.video import draw_frame
-
         return draw_frame(self.state, self.state.timestep, tuple(self._plans))
 
 

@@ -18,6 +18,7 @@ from tqdm import tqdm
 from magnified.config import ConfigError, add_config_args, config_from_args
 from magnified.types.scene import Scene
 from sim.scenes.womd import write_scenes
+from sim.scenes.synthetic.generate import generate_scenes
 
 EVAL_SEED_OFFSET = 1_000_003
 SHARD_NAME = "scenes.tfrecord-{:05d}-of-{:05d}"
@@ -25,7 +26,6 @@ _SHARD_RE = re.compile(r"scenes\.tfrecord-\d{5}-of-\d{5}$")
 
 
 def _synthetic(num_scenes: int, seed: int, env_id: str) -> Iterator[Scene]:
-    from sim.scenes.synthetic.generate import generate_scenes
     return generate_scenes(num_scenes, seed)
 
 

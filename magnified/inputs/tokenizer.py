@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from magnified.config import TokenizerConfig
+from magnified.inputs.prompt import PHRASES
 
 TOKENIZER_FILE = "tokenizer.json"
 BUILTIN_FORMAT = "magnified-builtin-tokenizer"
@@ -32,7 +33,6 @@ class Encoding:
 
 def default_pieces() -> list[str]:
     """The built-in multi-character vocabulary: prompt phrases, separators and number chunks."""
-    from magnified.inputs.prompt import PHRASES  # the prompt owns its sentence pieces
 
     ints = [f"{sign}{i}" for sign in ("", "-") for i in range(MAX_INT_PIECE + 1)]
     comma_ints = [f", {sign}{i}" for sign in ("", "-") for i in range(MAX_COMMA_INT_PIECE + 1)]

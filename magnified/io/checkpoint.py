@@ -258,35 +258,3 @@ def load_train_weights(directory: str | Path, module: torch.nn.Module) -> bool:
         raise CheckpointError(f"{path}: cannot read training weights: {e}") from None
     load_state_tensors(module, tensors, where=str(path))
     return True
-
-
-def load_checkpoint(directory: str | Path, device: torch.device | str | None = None):
-    """(policy, tokenizer, cfg, state) from a checkpoint directory; the policy is on `device`."""
-    from magnified.policy.base import build_policy, pick_device
-    from magnified.inputs.tokenizer import TokenizerError, load_tokenizer
-
-    d = Path(directory)
-    if not d.is_dir():
-        raise CheckpointError(f"checkpoint {d} does not exist")
-    for name in ("model.safetensors", "tokenizer.json", "config.toml", "state.json"):
-        if not (d / name).is_file():
-            raise CheckpointError(f"checkpoint {d} is incomplete: no {name}")
-    try:
-        cfg = load_config(d / "config.toml")
-    except (ConfigError, UnicodeDecodeError) as e:
-        raise CheckpointError(f"{d / 'config.toml'}: {e}") from None
-    state = read_state(d)
-    try:
-        tokenizer = load_tokenizer(str(d))
-    except TokenizerError as e:  # names the file
-        raise CheckpointError(str(e)) from None
-    try:
-        policy = build_policy(cfg, tokenizer, checkpoint_dir=str(d), device="cpu")
-    except (ValueError, KeyError, TypeError, RuntimeError) as e:  # e.g. a damaged config's impossible shapes
-        raise CheckpointError(f"{d}: cannot build the model its config.toml describes: {e}") from None
-    try:
-        tensors = load_file(str(d / "model.safetensors"))
-    except Exception as e:  # safetensors raises its own SafetensorError for a bad header
-        raise CheckpointError(f"{d / 'model.safetensors'}: cannot read weights: {e}") from None
-    load_state_tensors(policy, tensors, where=str(d / "model.safetensors"))
-    return policy.to(device if device is not None else pick_device()), tokenizer, cfg, state

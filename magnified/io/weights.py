@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -9,8 +10,8 @@ from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
-from magnified.io.checkpoint import state_tensors
 from magnified.config import Config, load_config, to_toml
+from magnified.io.checkpoint import state_tensors
 from magnified.io.weights_integrity import WeightsRefused, safetensors_header
 
 
@@ -34,12 +35,22 @@ def read_metadata(blob: bytes) -> dict[str, str]:
     return meta
 
 
-def unpack_weights(blob: bytes) -> tuple[dict[str, torch.Tensor], Config, str, int]:
-    """(state_dict, config, tokenizer_json, version) from a pack_weights blob; WeightsRefused if it is damaged."""
+@dataclass(frozen=True)
+class UnpackedWeights:
+    """A pack_weights blob's contents: the state dict, the config, the tokenizer's JSON and the policy version."""
+
+    state: dict[str, torch.Tensor]
+    cfg: Config
+    tokenizer_json: str
+    version: int
+
+
+def unpack_weights(blob: bytes) -> UnpackedWeights:
+    """The contents of a pack_weights blob; WeightsRefused if it is damaged."""
     meta = read_metadata(blob)
     try:
         cfg = _config_from_toml(meta["config_toml"])
-        return st_load(blob), cfg, meta["tokenizer_json"], int(meta["policy_version"])
+        return UnpackedWeights(st_load(blob), cfg, meta["tokenizer_json"], int(meta["policy_version"]))
     except (KeyError, ValueError, SafetensorError) as e:  # ValueError: ConfigError, UnicodeError, a bad int
         raise WeightsRefused(f"weights blob is damaged ({type(e).__name__}: {e})") from None
 
@@ -50,23 +61,3 @@ def _config_from_toml(text: str) -> Config:
         path = Path(tmp) / "config.toml"
         path.write_text(text, encoding="utf-8")
         return load_config(path)
-
-
-def policy_from_weights(blob: bytes, device: str | None = None):
-    """(policy, tokenizer, cfg, version) rebuilt from a pack_weights blob; WeightsRefused if it is damaged."""
-    from magnified.io.checkpoint import CheckpointError, load_state_tensors
-    from magnified.policy.base import build_policy, pick_device
-    from magnified.inputs.tokenizer import load_tokenizer
-
-    state, cfg, tok_json, version = unpack_weights(blob)
-    try:
-        with tempfile.TemporaryDirectory() as tmp:
-            (Path(tmp) / "tokenizer.json").write_text(tok_json, encoding="utf-8")
-            tokenizer = load_tokenizer(tmp)
-        policy = build_policy(cfg, tokenizer)
-        load_state_tensors(policy, state)
-    except (ValueError, KeyError, TypeError, RuntimeError, CheckpointError) as e:  # TokenizerError is a ValueError
-        raise WeightsRefused(f"weights blob does not rebuild a policy ({type(e).__name__}: {e})") from None
-    policy.to(device or pick_device())
-    policy.eval()
-    return policy, tokenizer, cfg, version

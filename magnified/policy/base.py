@@ -3,10 +3,14 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Protocol
 
+import numpy as np
 import torch
 from torch import nn
+
+from magnified.inputs.codec import Alignment, DecodeResult
+from magnified.types.scene import Scene
 
 
 @dataclass(frozen=True)
@@ -172,38 +176,45 @@ def pick_device() -> torch.device:
     return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
 
 
-# ----------------------------------------------------------------------------- registry
+# ----------------------------------------------------------------------------- planners
 
 
-def _build_builtin(cfg: Any, tokenizer: Any, checkpoint_dir: str | None) -> Policy:
-    from magnified.policy.builtin import BuiltinPolicy
-    return BuiltinPolicy.from_config(cfg, tokenizer)
+@dataclass(frozen=True)
+class PlanResult:
+    """One plan for one scene, from any planner: the model, or a baseline that writes no text.
+
+    xy          (N, 2) float64 [m] in the scene's ego frame at its current time, waypoint k at (k+1)/hz s;
+                a model's parsed waypoints are padded to N by holding the last parsed point (the origin if none)
+    hz          [Hz] rate of xy
+    num_parsed  waypoints the codec could parse (all N for a baseline); parse_ok: the text was a complete plan
+    The model's text and its tokens, None or empty for baselines:
+    decoded, alignment  the codec's parse and each waypoint's token span
+    tokens      (L,) int64 output tokens up to and including EOS; logprobs (L,) float32 sampling log-probs
+    offsets     (L, 2) int character [start, end) of each output token in `text` (EOS: empty at the end)
+    raster      (H, W, 3) uint8 and prompt_ids (P,) int64: the model inputs, kept for the rollout
+    """
+
+    xy: np.ndarray
+    hz: float
+    num_parsed: int
+    parse_ok: bool
+    decoded: DecodeResult | None = None
+    alignment: Alignment | None = None
+    text: str = ""
+    tokens: np.ndarray | None = None
+    logprobs: np.ndarray | None = None
+    offsets: np.ndarray | None = None
+    raster: np.ndarray | None = None
+    prompt_ids: np.ndarray | None = None
 
 
-def _build_hf(cfg: Any, tokenizer: Any, checkpoint_dir: str | None) -> Policy:
-    from magnified.policy.hf import HFPolicy
-    return HFPolicy.from_config(cfg, tokenizer, checkpoint_dir=checkpoint_dir)
+class Planner(Protocol):
+    """What the re-plan loop drives: a batch of scenes in, one PlanResult per scene out.
 
+    uses_log: the planner is privileged (the log replay): the loop hands it the log at the current step
+    instead of the observation of the simulated past. `generator` seeds sampling planners; others ignore it.
+    """
 
-class Registry(dict):
-    """A plain dict that refuses to overwrite a name."""
+    uses_log: bool
 
-    def register(self, name: str, builder: Callable[..., Policy]) -> None:
-        if name in self:
-            raise KeyError(f"policy backend {name!r} is already registered")
-        self[name] = builder
-
-
-BACKENDS: Registry = Registry()
-BACKENDS.register("builtin", _build_builtin)
-BACKENDS.register("hf", _build_hf)
-
-
-def build_policy(cfg: Any, tokenizer: Any, checkpoint_dir: str | None = None,
-                 device: torch.device | str | None = None) -> Policy:
-    """Build the policy named by cfg.model.backend (randomly initialised; see checkpoint.py to load)."""
-    name = cfg.model.backend
-    if name not in BACKENDS:
-        raise KeyError(f"unknown model.backend {name!r} (known: {', '.join(sorted(BACKENDS))})")
-    policy = BACKENDS[name](cfg, tokenizer, checkpoint_dir)
-    return policy.to(device if device is not None else pick_device())
+    def plan(self, scenes: list[Scene], generator: torch.Generator | None = None) -> list[PlanResult]: ...

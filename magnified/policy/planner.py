@@ -1,7 +1,7 @@
 """Scenes -> model inputs -> sampled text -> waypoints: the one planning path shared by actors and evaluator."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+import dataclasses
 
 import numpy as np
 import torch
@@ -9,32 +9,9 @@ import torch
 from magnified.config import Config
 from magnified.inputs.example import collate, make_example
 from magnified.types.scene import Scene
-from magnified.inputs.codec import Alignment, DecodeResult, align_tokens, check_plausible, decode_plan
-
-
-@dataclass(frozen=True)
-class PlanResult:
-    """One sampled plan for one scene.
-
-    xy          (N, 2) float64 [m] at trajectory.output_hz in the scene's ego frame at its current time;
-                the parsed waypoints, padded to N by holding the last parsed point (the origin if none)
-    num_parsed  waypoints the codec could parse; parse_ok: the text was a complete, well-formed plan
-    tokens      (L,) int64 output tokens up to and including EOS; logprobs (L,) float32 sampling log-probs
-    offsets     (L, 2) int character [start, end) of each output token in `text` (EOS: empty at the end)
-    raster      (H, W, 3) uint8 and prompt_ids (P,) int64: the model inputs, kept for the rollout
-    """
-
-    xy: np.ndarray
-    num_parsed: int
-    parse_ok: bool
-    decoded: DecodeResult
-    alignment: Alignment
-    text: str
-    tokens: np.ndarray
-    logprobs: np.ndarray
-    offsets: np.ndarray
-    raster: np.ndarray
-    prompt_ids: np.ndarray
+from magnified.inputs.codec import align_tokens, check_plausible, decode_plan
+from magnified.policy.base import PlanResult
+from magnified.policy.loading import load_checkpoint
 
 
 def output_offsets(tokenizer, ids: list[int]) -> tuple[str, np.ndarray]:
@@ -61,7 +38,9 @@ def pad_plan(xy: np.ndarray, num_waypoints: int) -> np.ndarray:
 
 
 class ModelPlanner:
-    """Plans with a policy: `plan(scenes)` samples one text plan per scene and decodes it."""
+    """Plans with a policy: `plan(scenes)` samples one text plan per scene and decodes it (a Planner)."""
+
+    uses_log = False  # it sees the observation of the simulated past, never the log's future
 
     def __init__(self, policy, tokenizer, cfg: Config):
         self.policy, self.tokenizer, self.cfg = policy, tokenizer, cfg
@@ -97,7 +76,7 @@ class ModelPlanner:
             decoded = check_plausible(decode_plan(text, n), max_step)
             alignment = align_tokens(decoded, offsets, n)
             results.append(PlanResult(
-                xy=pad_plan(decoded.xy, n), num_parsed=int(min(len(decoded.xy), n)),
+                xy=pad_plan(decoded.xy, n), hz=cfg.trajectory.output_hz, num_parsed=int(min(len(decoded.xy), n)),
                 parse_ok=decoded.status == "ok", decoded=decoded, alignment=alignment, text=text,
                 tokens=ids.astype(np.int64), logprobs=logprobs[i, :length].astype(np.float32),
                 offsets=offsets, raster=ex.raster, prompt_ids=np.asarray(ex.prompt_ids, np.int64),
@@ -111,11 +90,8 @@ def load_planner(checkpoint_dir: str, cfg: Config | None = None, device: str | N
     Given a cfg, its eval and rl sections (greedy, temperature) override the checkpoint's, while the
     model inputs (raster, prompt, trajectory, tokenizer) always come from the checkpoint.
     """
-    import dataclasses
-
-    from magnified.io.checkpoint import load_checkpoint
-
-    policy, tokenizer, ckpt_cfg, _ = load_checkpoint(checkpoint_dir, device=device)
+    loaded = load_checkpoint(checkpoint_dir, device=device)
+    policy, tokenizer, ckpt_cfg = loaded.policy, loaded.tokenizer, loaded.cfg
     policy.eval()
     if cfg is not None:
         ckpt_cfg = dataclasses.replace(ckpt_cfg, eval=cfg.eval, rl=dataclasses.replace(ckpt_cfg.rl, temperature=cfg.rl.temperature))

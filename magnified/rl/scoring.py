@@ -7,11 +7,12 @@ import numpy as np
 
 from magnified.config import Config
 from magnified.metrics.planning import PlanCosts, score_plans
-from magnified.policy.planner import PlanResult
+from magnified.policy.base import PlanResult
 from magnified.rl.rewards import Reward, waypoint_costs
 from magnified.io.rollout import RolloutData
 from magnified.types.scene import Scene
 from magnified.inputs.codec import upsample
+from magnified.types.route import with_route
 
 
 @dataclass(frozen=True)
@@ -85,7 +86,6 @@ def collect_rollouts(planner, reward: Reward, scenes: list[Scene], *, samples_pe
     The one sampling-and-scoring path, shared by the actor processes and the learner's serial mode.
     Scenes may be in any frame; each is moved to its SDC's ego frame at t0 first.
     """
-    from magnified.types.route import with_route
 
     egos = [with_route(s).in_ego_frame() for s in scenes]
     egos = [s for s in egos for _ in range(samples_per_scene)]

@@ -1,71 +1,13 @@
-"""RLFT learner math, process-free: rollouts -> padded batch -> REINFORCE + baseline + KL update."""
+"""The RLFT update, process-free: REINFORCE + value baseline + KL to the frozen SFT reference."""
 from __future__ import annotations
 
 import copy
 import time
-from dataclasses import dataclass
-
-import numpy as np
 import torch
 
 from magnified.config import Config
 from magnified.rl.loss import rl_loss
-from magnified.io.rollout import RolloutData
-
-
-@dataclass(frozen=True)
-class RLBatch:
-    """Padded tensors of B rollouts.
-
-    images (B, H, W, 3) uint8; prompt_ids (B, P) int64, prompt_mask (B, P) bool (right-padded)
-    actions (B, L) int64 output tokens; mask (B, L) bool up to and including EOS
-    rewards (B, L) float32 per-token rewards; behaviour_logprobs (B, L) float32 sampling log-probs
-    policy_versions (B,) int64
-    """
-
-    images: torch.Tensor
-    prompt_ids: torch.Tensor
-    prompt_mask: torch.Tensor
-    actions: torch.Tensor
-    mask: torch.Tensor
-    rewards: torch.Tensor
-    behaviour_logprobs: torch.Tensor
-    policy_versions: torch.Tensor
-
-    def to(self, device) -> "RLBatch":
-        return RLBatch(**{k: v.to(device) for k, v in self.__dict__.items()})
-
-
-def rollouts_to_batch(rollouts: list[RolloutData], pad_id: int) -> RLBatch:
-    """Stack rollouts into right-padded tensors (rasters must share one size)."""
-    b = len(rollouts)
-    p = max(len(r.prompt_ids) for r in rollouts)
-    t = max(len(r.output_ids) for r in rollouts)
-    prompt = np.full((b, p), pad_id, np.int64)
-    pmask = np.zeros((b, p), bool)
-    actions = np.full((b, t), pad_id, np.int64)
-    mask = np.zeros((b, t), bool)
-    rewards = np.zeros((b, t), np.float32)
-    blogp = np.zeros((b, t), np.float32)
-    for i, r in enumerate(rollouts):
-        prompt[i, :len(r.prompt_ids)] = r.prompt_ids
-        pmask[i, :len(r.prompt_ids)] = True
-        n = len(r.output_ids)
-        actions[i, :n], mask[i, :n] = r.output_ids, True
-        rewards[i, :n], blogp[i, :n] = r.token_rewards, r.sample_logprobs
-    images = np.stack([r.raster for r in rollouts])
-    return RLBatch(
-        images=torch.from_numpy(images), prompt_ids=torch.from_numpy(prompt), prompt_mask=torch.from_numpy(pmask),
-        actions=torch.from_numpy(actions), mask=torch.from_numpy(mask), rewards=torch.from_numpy(rewards),
-        behaviour_logprobs=torch.from_numpy(blogp),
-        policy_versions=torch.tensor([r.policy_version for r in rollouts], dtype=torch.int64),
-    )
-
-
-def rl_lr(step: int, cfg: Config) -> float:
-    """Linear warm-up over the first warmup_frac of the steps, then constant (DESIGN.md)."""
-    warm = max(1, int(round(cfg.rl.warmup_frac * cfg.rl.steps)))
-    return cfg.rl.lr_peak * min(1.0, (step + 1) / warm)
+from magnified.rl.batch import RLBatch, rl_lr
 
 
 def reset_value_head(policy: torch.nn.Module) -> None:

@@ -17,6 +17,7 @@ from magnified.io.weights_integrity import WeightsRefused, safetensors_header, v
 from magnified.transport.session import (ROLES, LearnerNotFound, TransportError, access_control, actor_key,
                                      check_name, find_learner_runs, learner_key, open_session, resolve_run,
                                      rollouts_key, weights_key, weights_version_key, zenoh_config)
+from magnified.config import add_config_args, config_from_args
 
 log = logging.getLogger(__name__)
 
@@ -399,7 +400,6 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
     import signal
 
-    from magnified.config import add_config_args, config_from_args
 
     parser = argparse.ArgumentParser(prog="python -m magnified.transport", description=main.__doc__)
     parser.add_argument("command", choices=("router", "runs"))

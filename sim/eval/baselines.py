@@ -1,27 +1,15 @@
 """Evaluation policies: the log (expert replay), constant velocity, and checkpoints via magnified.policy.planner."""
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from magnified.config import Config
 from magnified.types.scene import Scene
-
-
-@dataclass(frozen=True)
-class PlanResult:
-    """A baseline policy's plan for one scene (the fields the evaluator reads from any planner's result).
-
-    xy        (N, 2) float64 [m] in the scene's ego frame at its current time, waypoint k at (k+1)/hz s
-    parse_ok  always True: baselines write no text
-    hz        [Hz] rate of xy (the evaluator reads it when present, else the planner's output_hz)
-    """
-
-    xy: np.ndarray
-    parse_ok: bool
-    hz: float
+from magnified.policy.base import PlanResult
+from magnified.policy.planner import load_planner
 
 
 class LogPlanner:
@@ -39,7 +27,7 @@ class LogPlanner:
         self.hz = cfg.trajectory.sim_hz
         self.num_points = int(round(cfg.trajectory.horizon_s * self.hz))
 
-    def plan(self, scenes: list[Scene]) -> list[PlanResult]:
+    def plan(self, scenes: list[Scene], generator: torch.Generator | None = None) -> list[PlanResult]:
         out = []
         for scene in scenes:
             frame, t, sdc = scene.ego_frame(), scene.current_time_index, scene.sdc_index
@@ -50,7 +38,7 @@ class LogPlanner:
             xy = frame.to_local(scene.sdc_xy[ic])  # (N, 2)
             last = np.maximum.accumulate(np.where(ok, np.arange(len(ok)), -1))
             xy = np.where((last >= 0)[:, None], xy[np.maximum(last, 0)], 0.0)
-            out.append(PlanResult(xy=xy, parse_ok=True, hz=self.hz))
+            out.append(PlanResult(xy=xy, hz=self.hz, num_parsed=len(xy), parse_ok=True))
         return out
 
 
@@ -64,13 +52,13 @@ class ConstantVelocityPlanner:
         self.hz = cfg.trajectory.output_hz
         self.num_points = cfg.trajectory.num_waypoints
 
-    def plan(self, scenes: list[Scene]) -> list[PlanResult]:
+    def plan(self, scenes: list[Scene], generator: torch.Generator | None = None) -> list[PlanResult]:
         out = []
         times = (np.arange(self.num_points) + 1) / self.hz  # (N,) [s]
         for scene in scenes:
             frame, t, sdc = scene.ego_frame(), scene.current_time_index, scene.sdc_index
             v = frame.rotate_to_local(scene.tracks.velocity[sdc, t])  # (2,) [m/s]
-            out.append(PlanResult(xy=times[:, None] * v[None, :], parse_ok=True, hz=self.hz))
+            out.append(PlanResult(xy=times[:, None] * v[None, :], hz=self.hz, num_parsed=self.num_points, parse_ok=True))
         return out
 
 
@@ -89,10 +77,6 @@ def make_planner(spec: str, cfg: Config):
     if not path.exists():
         raise FileNotFoundError(
             f"policy {spec!r} is neither one of {', '.join(POLICIES)} nor an existing checkpoint directory")
-    try:
-        from magnified.policy.planner import load_planner
-    except ImportError as e:  # the model stack is optional for the baselines
-        raise NotImplementedError(f"checkpoint policies need magnified.policy.planner.load_planner, which failed to import: {e}") from e
     return load_planner(str(path), cfg)
 
 
@@ -104,11 +88,3 @@ def policy_name(spec: str) -> str:
     if p.parent.name == "checkpoints":
         return f"{p.parent.parent.name}_{p.name}"
     return p.name
-
-
-def plan_rate(planner, result) -> float:
-    """[Hz] of a plan result: its own `hz` when it has one, else its planner's trajectory.output_hz."""
-    hz = getattr(result, "hz", None)
-    if hz:
-        return float(hz)
-    return float(planner.cfg.trajectory.output_hz)

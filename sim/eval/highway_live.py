@@ -13,9 +13,11 @@ import time
 import numpy as np
 
 from magnified.metrics.geometry import box_corners
-from magnified.metrics.planning import logged_future, scene_metrics
-from magnified.types.scene import Frame
-from sim.eval.closed_loop import EvalSettings, SceneResult, Timing, _call_planner, plan_to_world, score_executed
+from magnified.metrics.planning import logged_future
+from magnified.policy.base import Planner
+from magnified.types.scene import Frame, Scene
+from sim.eval.closed_loop import EvalSettings, Timing, open_loop_records, replan_loop
+from sim.eval.results import SceneResult, score_executed
 from sim.scenes.highway.adapter import CURRENT_INDEX, HighwayAdapter, make_env, record_episode
 
 
@@ -27,7 +29,53 @@ def _others_now(adapter: HighwayAdapter) -> tuple[np.ndarray, np.ndarray]:
     return box_corners(tr.x[rows, t], tr.y[rows, t], tr.heading[rows, t], tr.length[rows, t], tr.width[rows, t]), tr.ids[rows]
 
 
-def evaluate_highway(env_id: str, num_episodes: int, planner, settings: EvalSettings,
+class HighwayWorld:
+    """Live highway-env episodes, one adapter each, with their recordings as the logs; records what it drove."""
+
+    def __init__(self, env_id: str, seeds: list[int], logs: list[Scene], settings: EvalSettings,
+                 config_overrides: dict | None = None):
+        self.logs, self.settings = logs, settings
+        self.adapters = [HighwayAdapter(env_id, s, config_overrides) for s in seeds]
+        h = settings.horizon_steps
+        self.ego_xy, self.ego_heading = np.zeros((len(logs), h, 2)), np.zeros((len(logs), h))
+        self.boxes: list[list[dict]] = [[] for _ in logs]  # per episode, per step: {track id: (4, 2) corners}
+        self.crashed = np.zeros(len(logs), bool)
+        self.step = 0
+
+    def observe(self, privileged: bool, step: int) -> list[Scene]:
+        if privileged:  # the expert replays its recording
+            return [log.with_current_time(CURRENT_INDEX + step) for log in self.logs]
+        return [a.scene() for a in self.adapters]
+
+    def execute(self, plans_world: list[np.ndarray], num_steps: int) -> None:
+        for j in range(num_steps):
+            for e, (a, plan) in enumerate(zip(self.adapters, plans_world)):
+                pose = a.ego_pose()
+                local = Frame((pose[0], pose[1]), pose[2]).to_local(plan[j:])  # the rest of the plan, now
+                a.step_plan(local, self.settings.sim_hz, num_steps=1, dynamics=self.settings.dynamics)
+                self.ego_xy[e, self.step], self.ego_heading[e, self.step] = a.ego_pose()[:2], a.ego_pose()[2]
+                self.crashed[e] |= a.crashed
+                corners, ids = _others_now(a)
+                self.boxes[e].append({int(i): c for i, c in zip(ids, corners)})
+            self.step += 1
+
+    def agent_boxes(self, e: int) -> tuple[np.ndarray, np.ndarray]:
+        """Episode e's other road objects over the drive: corners (K, H, 4, 2) and valid (K, H)."""
+        ids = sorted({i for step in self.boxes[e] for i in step})
+        h = self.settings.horizon_steps
+        corners, valid = np.zeros((len(ids), h, 4, 2)), np.zeros((len(ids), h), bool)
+        for j, step in enumerate(self.boxes[e]):
+            for r, i in enumerate(ids):
+                if i in step:
+                    corners[r, j], valid[r, j] = step[i], True
+        return corners, valid
+
+    def close(self) -> None:
+        for a in self.adapters:
+            a.close()
+
+
+def evaluate_highway(env_id: str, num_episodes: int, planner: Planner, settings: EvalSettings,
                      config_overrides: dict | None = None, max_attempts: int | None = None) -> tuple[list[SceneResult], Timing]:
     """Open and closed loop on `num_episodes` clean live episodes of env_id, planned in one batch per re-plan."""
     timing = Timing()
@@ -43,53 +91,24 @@ def evaluate_highway(env_id: str, num_episodes: int, planner, settings: EvalSett
             logs.append(log)
             seeds.append(seed)
     env.close()
-    adapters = [HighwayAdapter(env_id, s, config_overrides) for s in seeds]
-    h, k, dt = settings.horizon_steps, settings.replan_every, 1.0 / settings.sim_hz
-    ego_xy, ego_heading = np.zeros((len(logs), h, 2)), np.zeros((len(logs), h))
-    boxes: list[list[dict]] = [[] for _ in logs]  # per episode, per step: {track id: (4, 2) corners}
-    crashed = np.zeros(len(logs), bool)
-    failures = np.zeros(len(logs))
-    open_records, ol_err = [], []
-    replans = 0
-    for step_i in range(0, h, k):
-        if getattr(planner, "uses_log", False):  # the expert replays its recording
-            scenes = [log.with_current_time(CURRENT_INDEX + step_i) for log in logs]
-        else:
-            scenes = [a.scene() for a in adapters]
-        results = _call_planner(planner, scenes, settings.seed * 1_000_003 + 7919 * step_i, timing)
-        plans = [plan_to_world(planner, r, sc, settings)[0] for r, sc in zip(results, scenes)]
-        failures += [0 if r.parse_ok else 1 for r in results]
-        replans += 1
-        if step_i == 0:
-            for log, plan, r in zip(logs, plans, results):
-                ok = np.ones(h, bool)
-                open_records.append(scene_metrics(log, plan, ok, parse_failed=not r.parse_ok, hz=settings.sim_hz))
-                log_xy, log_ok = logged_future(log, h)
-                ol_err.append((np.linalg.norm(plan - log_xy, axis=-1), log_ok))
-        for j in range(step_i, min(step_i + k, h)):
-            for e, (a, plan) in enumerate(zip(adapters, plans)):
-                pose = a.ego_pose()
-                local = Frame((pose[0], pose[1]), pose[2]).to_local(plan[j - step_i:])  # the rest of the plan, now
-                a.step_plan(local, settings.sim_hz, num_steps=1, dynamics=settings.dynamics)
-                ego_xy[e, j], ego_heading[e, j] = a.ego_pose()[:2], a.ego_pose()[2]
-                crashed[e] |= a.crashed
-                corners, ids = _others_now(a)
-                boxes[e].append({int(i): c for i, c in zip(ids, corners)})
-            timing.sim_steps += len(adapters)
-    out = []
+    world = HighwayWorld(env_id, seeds, logs, settings, config_overrides)
+    try:
+        trace = replan_loop(world, planner, settings, timing, settings.seed * 1_000_003)
+    finally:
+        world.close()
+    # The recording is the log; every step of the t0 plan is scored against it, as before the shared loop.
+    trace.first_plans = [(p, np.ones_like(ok)) for p, ok in trace.first_plans]
+    open_loop = open_loop_records(logs, trace, settings)
+    dt, out = 1.0 / settings.sim_hz, []
     for e, log in enumerate(logs):
-        ids = sorted({i for step in boxes[e] for i in step})
-        corners = np.zeros((len(ids), h, 4, 2))
-        valid = np.zeros((len(ids), h), bool)
-        for j, step in enumerate(boxes[e]):
-            for r, i in enumerate(ids):
-                if i in step:
-                    corners[r, j], valid[r, j] = step[i], True
-        rec, div, div_ok, costs = score_executed(log, ego_xy[e], ego_heading[e], corners, valid, failures[e] / replans, dt)
-        rec["highway_crashed"] = bool(crashed[e])  # highway-env's own collision flag, for comparison
-        out.append(SceneResult(e, log.scenario_id, open_records[e], rec, ol_err[e][0], ol_err[e][1], div, div_ok,
-                               replans, costs.overlap[0], costs.offroad[0]))
-    for a in adapters:
-        a.close()
+        corners, valid = world.agent_boxes(e)
+        score = score_executed(log, world.ego_xy[e], world.ego_heading[e], corners, valid,
+                               trace.failures[e] / trace.replans, dt)
+        score.record["highway_crashed"] = bool(world.crashed[e])  # highway-env's own collision flag, for comparison
+        rec, err, _ = open_loop[e]
+        _, log_ok = logged_future(log, settings.horizon_steps)
+        out.append(SceneResult(e, log.scenario_id, rec, score.record, err, log_ok, score.divergence,
+                               score.divergence_valid, trace.replans, score.costs.overlap[0], score.costs.offroad[0],
+                               time_index=log.current_time_index))
     timing.sim_s = time.perf_counter() - start - timing.policy_s
     return out, timing

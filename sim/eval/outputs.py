@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from magnified.metrics.planning import METRIC_KEYS
-from sim.eval.closed_loop import SceneResult, Summary
+from sim.eval.results import SceneResult, Summary
 
 
 def metrics_json(summary: Summary, config: dict, num_scenes: int) -> dict:

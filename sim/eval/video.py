@@ -10,6 +10,8 @@ from magnified.metrics.geometry import box_corners, boxes_overlap
 from magnified.types.scene import FeatureKind, Frame
 from sim.simulator import SimState
 
+from magnified.io.archive import BEV_TOPIC, PLAN_TOPIC, descriptor_set, foxglove_messages
+
 FRAME_PX = 512  # [px] video side (a multiple of 16, as H.264 wants)
 VIEW_M = 80.0  # [m] side of the square the video shows, centred on the ego
 FPS = 10  # the simulation rate: one frame per step
@@ -117,7 +119,6 @@ def _line(entity, xy: np.ndarray, rgba, thickness: float = 0.3) -> None:
 def scene_update(state: SimState, step: int, plans: tuple, stamp_ns: int) -> bytes:
     """/plan at one step: a foxglove.SceneUpdate in the world frame with the ego box, the plan being
     executed, the executed path, the log's ego path and the other agents."""
-    from magnified.io.archive import foxglove_messages
 
     fox = foxglove_messages()
     update = fox["foxglove.SceneUpdate"]()
@@ -144,7 +145,6 @@ def write_mcap(path: str | Path, state: SimState, plans: tuple, images: list[np.
     (foxglove.SceneUpdate), one message each per step, log times from 0 at the start."""
     from mcap.writer import CompressionType, Writer
 
-    from magnified.io.archive import BEV_TOPIC, PLAN_TOPIC, descriptor_set, foxglove_messages
 
     fox = foxglove_messages()
     path = Path(path)

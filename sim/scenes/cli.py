@@ -10,6 +10,8 @@ from magnified.config import Config, ConfigError, add_config_args, config_from_a
 from magnified.types.scene import Scene
 from sim.scenes.tfrecord import BadRecords, TFRecordError
 from sim.scenes.womd import SceneDataset, ScenarioDecodeError, iter_scenes, resolve_paths
+from magnified.inputs.raster import render
+from magnified.inputs.prompt import build_prompt
 
 
 def summarize(scene: Scene) -> dict:
@@ -53,7 +55,6 @@ def _scene_at(args: argparse.Namespace, cfg: Config) -> Scene:
 def cmd_render(args: argparse.Namespace, cfg: Config) -> int:
     import cv2
 
-    from magnified.inputs.raster import render  # imported here: only this command needs it
 
     image = render(_scene_at(args, cfg), cfg.raster)  # (H, W, 3) uint8, RGB
     out = Path(args.out)
@@ -65,7 +66,6 @@ def cmd_render(args: argparse.Namespace, cfg: Config) -> int:
 
 
 def cmd_prompt(args: argparse.Namespace, cfg: Config) -> int:
-    from magnified.inputs.prompt import build_prompt  # imported here: only this command needs it
 
     prompt = build_prompt(_scene_at(args, cfg), cfg.prompt)
     print(prompt)

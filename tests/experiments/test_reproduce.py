@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from experiments import grid_report as reproduce_report, reproduce
+from experiments import grid, grid_report as reproduce_report, reproduce
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = str(ROOT / "configs" / "tiny.toml")
@@ -94,7 +94,7 @@ def test_plan_counts_the_whole_grid_and_resumes_interrupted_training(tmp_path, c
 
 
 def fake_eval(root: Path, name: str, seed, loop: str, **metrics) -> None:
-    d = reproduce.eval_dir(root, name, seed, loop)
+    d = grid.eval_dir(root, name, seed, loop)
     d.mkdir(parents=True)
     base = {"ade_8s": 5.0, "overlap_rate": 0.2, "offroad_rate": 0.1, "route_progress": 1.0, "parse_failure_rate": 0.0}
     rec = {**base, **metrics}
@@ -112,8 +112,8 @@ def test_report_gives_mean_and_spread_and_checks_the_claim(tmp_path):
     assert "seed 0: -25.0% / -40.0% / +4.0% (holds); seed 1: -16.7% / -28.6% / +4.0% (holds)" in report
     assert "RLFT, w_o = 0" in report and (tmp_path / "wo_tradeoff.png").stat().st_size > 1000
     for seed in (0, 1):  # ADE 12% worse: the claim fails
-        (reproduce.eval_dir(tmp_path, "rlft_w_o=0.5", seed, "open") / "metrics.json").unlink()
-        reproduce.eval_dir(tmp_path, "rlft_w_o=0.5", seed, "open").rmdir()
+        (grid.eval_dir(tmp_path, "rlft_w_o=0.5", seed, "open") / "metrics.json").unlink()
+        grid.eval_dir(tmp_path, "rlft_w_o=0.5", seed, "open").rmdir()
         fake_eval(tmp_path, "rlft_w_o=0.5", seed, "open", overlap_rate=0.1, offroad_rate=0.05, ade_8s=5.6)
     assert "does NOT hold" in reproduce_report.write_report(tmp_path, [0, 1]).read_text()
 
@@ -140,14 +140,14 @@ def test_readme_block_is_rewritten_from_the_reports(tmp_path):
 def test_the_default_cell_is_the_configs_alpha():
     from magnified.config import load_config
 
-    assert float(reproduce.DEFAULT_ALPHA) == load_config().rl.alpha
+    assert float(grid.DEFAULT_ALPHA) == load_config().rl.alpha
     assert load_config().reward.w_o == 0.5 and load_config().reward.level == "token"
 
 
 def test_the_claim_compares_only_the_seeds_both_rows_have():
     sft = {"seed": [0, 1], "overlap_rate": [0.10, 0.02], "offroad_rate": [0.10, 0.05], "ade_8s": [2.0, 1.0]}
     rlft = {"seed": [0], "overlap_rate": [0.09], "offroad_rate": [0.09], "ade_8s": [2.1]}
-    data = {"open": {"sft": sft, f"rlft_{reproduce.DEFAULT_RLFT}": rlft}, "closed": {}}
+    data = {"open": {"sft": sft, f"rlft_{grid.DEFAULT_RLFT}": rlft}, "closed": {}}
     (line,) = reproduce_report.claim_lines(data)
     # against seed 0's SFT alone: -10 % / -10 % / +5 %; against the 2-seed mean it would be +50 % overlap
     assert "seed 0 only" in line and "overlap rate -10.0%" in line and "the claim holds" in line
@@ -176,7 +176,7 @@ def test_report_sets_rlft_beside_the_no_reward_control(tmp_path):
         fake_eval(tmp_path, "rlft_w_o=0.5", seed, "open", overlap_rate=0.15, offroad_rate=0.08)
     assert "no reward" not in reproduce_report.write_report(tmp_path, [0, 1]).read_text()  # no control run: no section
     for seed in (0, 1):
-        fake_eval(tmp_path, f"rlft_{reproduce.NO_REWARD}", seed, "open", overlap_rate=0.16, offroad_rate=0.11)
+        fake_eval(tmp_path, f"rlft_{grid.NO_REWARD}", seed, "open", overlap_rate=0.16, offroad_rate=0.11)
     report = reproduce_report.write_report(tmp_path, [0, 1]).read_text()
     assert "## Control: the same RLFT with no reward (open loop)" in report
     assert "| RLFT, no reward (control) | 2 | 5.000 ± 0.000 | 0.160 ± 0.000 | 0.110 ± 0.000 |" in report
@@ -188,5 +188,5 @@ def test_the_no_reward_cell_zeroes_every_reward():
     from magnified.config import load_config
     from magnified.rl.rewards import Reward
 
-    cfg = load_config(None, list(reproduce.RLFT_VARIANTS[reproduce.NO_REWARD]))
+    cfg = load_config(None, list(grid.RLFT_VARIANTS[grid.NO_REWARD]))
     assert cfg.reward.scale == 0.0 and Reward(cfg.reward).weights == {} and Reward(cfg.reward).parse_failure_penalty == 0

@@ -3,9 +3,10 @@ import numpy as np
 import pytest
 import torch
 
-from magnified.rl.update import RLFTLearner, frozen_copy, reset_value_head, rl_lr, rollouts_to_batch
+from magnified.rl.batch import rl_lr, rollouts_to_batch
+from magnified.rl.update import RLFTLearner, frozen_copy, reset_value_head
 from magnified.config import load_config
-from magnified.policy.base import build_policy
+from magnified.policy.registry import build_policy
 from magnified.io.rollout import RolloutData
 from magnified.inputs.tokenizer import build_tokenizer
 

@@ -14,10 +14,12 @@ from safetensors.torch import load_file
 
 from learner.__main__ import main as learner_main
 from learner.sft import SFTData, lr_at, train_sft
-from magnified.io.checkpoint import latest_checkpoint, load_checkpoint, read_state
+from magnified.io.checkpoint import latest_checkpoint, read_state
+from magnified.policy.loading import load_checkpoint
 from magnified.config import load_config
 from magnified.inputs.example import collate, make_example
-from magnified.policy.base import build_policy, sft_loss
+from magnified.policy.base import sft_loss
+from magnified.policy.registry import build_policy
 from magnified.inputs.tokenizer import build_tokenizer
 from sim.scenes.womd import SceneDataset
 
@@ -118,7 +120,8 @@ def test_tiny_sft_lowers_loss_and_writes_everything(scenes, tmp_path):
     tok = build_tokenizer(cfg.tokenizer)
     torch.manual_seed(cfg.sft.seed)
     init = build_policy(cfg, tok, device="cpu")  # the run's starting point (same seed)
-    trained, _, _, state = load_checkpoint(result.checkpoint, device="cpu")
+    loaded = load_checkpoint(result.checkpoint, device="cpu")
+    trained, state = loaded.policy, loaded.state
     assert state["step"] == 10 and state["data_position"]["samples_seen"] == 10 * cfg.sft.batch_size
     changed = [n for (n, a), (_, b) in zip(init.named_parameters(), trained.named_parameters()) if not torch.equal(a, b)]
     assert len(changed) > 0.9 * len(list(init.parameters()))

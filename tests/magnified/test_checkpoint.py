@@ -10,7 +10,8 @@ from safetensors import safe_open
 from magnified.io.checkpoint import (CheckpointError, capture_rng, checkpoint_dir, latest_checkpoint, load_checkpoint,
                                   load_optimizer_state, restore_rng, save_checkpoint)
 from magnified.config import load_config
-from magnified.policy.base import build_policy, sft_loss
+from magnified.policy.base import sft_loss
+from magnified.policy.registry import build_policy
 from magnified.inputs.tokenizer import BuiltinTokenizer, build_tokenizer
 
 torch.set_num_threads(1)
@@ -47,7 +48,8 @@ def test_save_load_identical_outputs(tmp_path, trained):
     assert d == tmp_path / "checkpoints" / "step_0000001"
     assert sorted(p.name for p in d.iterdir()) == ["config.toml", "model.safetensors", "optimizer.safetensors",
                                                      "state.json", "tokenizer.json"]
-    p2, tok2, cfg2, state = load_checkpoint(d, device="cpu")
+    loaded = load_checkpoint(d, device="cpu")
+    p2, tok2, cfg2, state = loaded.policy, loaded.tokenizer, loaded.cfg, loaded.state
     assert cfg2 == cfg and tok2.vocab_size == tok.vocab_size
     assert state["step"] == 1 and state["policy_version"] == 1 and state["data_position"] == {"samples_seen": 2}
     with torch.no_grad():
@@ -63,7 +65,7 @@ def test_save_load_identical_outputs(tmp_path, trained):
 def test_optimizer_round_trip(tmp_path, trained):
     cfg, tok, policy, opt, inputs, step = trained
     d = save_checkpoint(tmp_path / "ck", policy, tok, cfg, {"step": 1}, optimizer=opt)
-    p2, _, _, _ = load_checkpoint(d, device="cpu")
+    p2 = load_checkpoint(d, device="cpu").policy
     opt2 = torch.optim.AdamW(p2.parameters(), lr=5.0)  # wrong lr: the checkpoint's must win
     load_optimizer_state(d, opt2)
     assert opt2.param_groups[0]["lr"] == 1e-3 and opt2.param_groups[0]["betas"] == (0.9, 0.999)

@@ -46,9 +46,10 @@ def make_room():
 
 def checkpoint():
     import torch
-    from magnified.io.checkpoint import CheckpointError, checkpoint_dir, latest_checkpoint, load_checkpoint, save_checkpoint
+    from magnified.io.checkpoint import CheckpointError, checkpoint_dir, latest_checkpoint, save_checkpoint
+    from magnified.policy.loading import load_checkpoint
     from magnified.config import load_config
-    from magnified.policy.base import build_policy
+    from magnified.policy.registry import build_policy
     from magnified.inputs.tokenizer import build_tokenizer
 
     cfg = load_config(os.environ["TINY"])
@@ -69,7 +70,8 @@ def checkpoint():
         error = str(e)
     make_room()
     latest = latest_checkpoint(run)
-    loaded, _, _, state = load_checkpoint(latest, device="cpu")
+    loaded = load_checkpoint(latest, device="cpu")
+    loaded, state = loaded.policy, loaded.state
     return {"error": error, "entries": sorted(os.listdir(run / "checkpoints")), "latest": latest.name,
             "loaded_step": state["step"],
             "loaded_is_step_1": all(torch.equal(v, first[k]) for k, v in loaded.state_dict().items())}

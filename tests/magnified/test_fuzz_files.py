@@ -152,7 +152,7 @@ def clean_checkpoint() -> dict[str, bytes]:
     """{file name: bytes} of a real tiny checkpoint with optimizer state."""
     from magnified.io.checkpoint import save_checkpoint
     from magnified.config import load_config
-    from magnified.policy.base import build_policy
+    from magnified.policy.registry import build_policy
     from magnified.inputs.tokenizer import build_tokenizer
 
     cfg = load_config(ROOT / "configs" / "tiny.toml", ["model.d_model=16"])
@@ -180,9 +180,11 @@ def damaged_checkpoint(draw) -> tuple[str, bytes]:
 
 
 def _load_all(d: Path) -> None:
-    from magnified.io.checkpoint import load_checkpoint, load_optimizer_state
+    from magnified.io.checkpoint import load_optimizer_state
+    from magnified.policy.loading import load_checkpoint
 
-    policy, _, _, state = load_checkpoint(d, device="cpu")
+    loaded = load_checkpoint(d, device="cpu")
+    policy, state = loaded.policy, loaded.state
     assert isinstance(state, dict)
     load_optimizer_state(d, torch.optim.AdamW(policy.parameters(), lr=1e-3))
 
@@ -228,7 +230,7 @@ def test_the_clean_checkpoint_loads_and_a_pickle_is_refused(tmp_path):
 def clean_blob() -> bytes:
     """A real pack_weights blob of a tiny policy."""
     from magnified.config import load_config
-    from magnified.policy.base import build_policy
+    from magnified.policy.registry import build_policy
     from magnified.inputs.tokenizer import build_tokenizer
     from magnified.io.weights import pack_weights
 
@@ -242,7 +244,8 @@ def clean_blob() -> bytes:
 @FUZZ
 @given(blob=st.deferred(lambda: mutated(clean_blob()) | huge_safetensors_length(clean_blob())))
 def test_mutated_weight_blobs_load_or_raise_weights_refused(blob):
-    from magnified.io.weights import policy_from_weights, unpack_weights
+    from magnified.io.weights import unpack_weights
+    from magnified.policy.loading import policy_from_weights
     from magnified.io.weights_integrity import WeightsRefused, safetensors_header
 
     with no_unpickling():
@@ -252,7 +255,8 @@ def test_mutated_weight_blobs_load_or_raise_weights_refused(blob):
             return
         assert isinstance(header, dict)
         try:
-            state, _, _, version = unpack_weights(blob)
+            unpacked = unpack_weights(blob)
+            state, version = unpacked.state, unpacked.version
             assert all(isinstance(t, torch.Tensor) for t in state.values()) and isinstance(version, int)
             policy_from_weights(blob, device="cpu")
         except WeightsRefused:

@@ -9,7 +9,7 @@ import torch
 
 from magnified.config import load_config
 from magnified.inputs.grammar import MASKED_LOGIT, PlanGrammar
-from magnified.policy.base import build_policy
+from magnified.policy.registry import build_policy
 from magnified.inputs.tokenizer import build_tokenizer
 from magnified.inputs.codec import decode_plan, encode_plan
 

@@ -85,7 +85,8 @@ def test_checkpoint_round_trip(setup, tmp_path):
     cfg, tok, policy, inputs = setup
     d = save_checkpoint(tmp_path / "ck", policy, tok, cfg, {"step": 4})
     assert (d / "hf_config.json").is_file() and (d / "hf_policy.json").is_file()
-    p2, tok2, cfg2, state = load_checkpoint(d, device="cpu")
+    loaded = load_checkpoint(d, device="cpu")
+    p2, tok2, cfg2, state = loaded.policy, loaded.tokenizer, loaded.cfg, loaded.state
     assert isinstance(p2, HFPolicy) and cfg2.model.backend == "hf" and state["step"] == 4
     target = torch.randint(4, tok.vocab_size, (3, 5))
     with torch.no_grad():
@@ -98,6 +99,6 @@ def test_checkpoint_round_trip(setup, tmp_path):
 
 def test_needs_a_model_path(setup):
     cfg, tok, _, _ = setup
-    from magnified.policy.base import build_policy
+    from magnified.policy.registry import build_policy
     with pytest.raises(ValueError, match="hf_model_path"):
         build_policy(dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, hf_model_path="")), tok)

@@ -6,7 +6,8 @@ import torch
 
 from magnified.config import load_config
 from magnified.policy.builtin import BuiltinPolicy
-from magnified.policy.base import SampleOutput, build_policy, finish_sample, sft_loss
+from magnified.policy.base import SampleOutput, finish_sample, sft_loss
+from magnified.policy.registry import build_policy
 from magnified.inputs.tokenizer import build_tokenizer
 
 torch.set_num_threads(1)

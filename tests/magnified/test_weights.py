@@ -5,9 +5,10 @@ import pytest
 import torch
 
 from magnified.config import load_config
-from magnified.policy.base import build_policy
+from magnified.policy.registry import build_policy
 from magnified.inputs.tokenizer import build_tokenizer
-from magnified.io.weights import WeightsRefused, pack_weights, policy_from_weights, read_metadata
+from magnified.io.weights import WeightsRefused, pack_weights, read_metadata
+from magnified.policy.loading import policy_from_weights
 
 
 def test_pack_then_rebuild_gives_identical_outputs():
@@ -16,7 +17,8 @@ def test_pack_then_rebuild_gives_identical_outputs():
     torch.manual_seed(0)
     policy = build_policy(cfg, tok, device="cpu").eval()
     blob = pack_weights(policy, tok, cfg, version=7)
-    again, tok2, cfg2, version = policy_from_weights(blob, device="cpu")
+    loaded = policy_from_weights(blob, device="cpu")
+    again, tok2, cfg2, version = loaded.policy, loaded.tokenizer, loaded.cfg, loaded.version
     assert version == 7 and cfg2 == cfg and tok2.vocab_size == tok.vocab_size
     images = torch.randint(0, 255, (2, 64, 64, 3), dtype=torch.uint8)
     prompt = torch.randint(0, tok.vocab_size, (2, 9))

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from magnified.config import load_config
-from sim.eval.closed_loop import EvalSettings, evaluate_batch, summarize
+from sim.eval.closed_loop import EvalSettings, evaluate_batch
+from sim.eval.results import summarize
 from sim.eval.highway_live import evaluate_highway
 from sim.eval.baselines import make_planner
 from tests.fixtures import EGO_LENGTH, AgentSpec, lead_braking_scene, scene_offroad_at, straight_road_scene
@@ -101,7 +102,7 @@ def test_errors_compound_in_closed_loop_only():
         uses_log = False
         cfg = CFG
 
-        def plan(self, scenes):
+        def plan(self, scenes, generator=None):  # the Planner protocol
             out = make_planner("constant_velocity", CFG).plan(scenes)
             return [dataclasses.replace(p, xy=p.xy + np.stack([np.zeros(len(p.xy)), (np.arange(len(p.xy)) + 1) / p.hz], -1))
                     for p in out]

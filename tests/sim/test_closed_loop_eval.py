@@ -94,7 +94,7 @@ def test_checkpoint_policy_evaluates_end_to_end(scenes_dir, tmp_path):
     torch = pytest.importorskip("torch")
     from magnified.io.checkpoint import checkpoint_dir, save_checkpoint
     from magnified.config import load_config
-    from magnified.policy.base import build_policy
+    from magnified.policy.registry import build_policy
     from magnified.inputs.tokenizer import build_tokenizer
 
     torch.set_num_threads(1)

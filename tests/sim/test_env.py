@@ -65,3 +65,19 @@ def test_observation_is_in_the_ego_frame():
     x, y = obs["agents"][0, :2]
     assert x > 5.0 and abs(y) < 1e-3  # the parked car is straight ahead whatever the world yaw
     np.testing.assert_allclose(obs["ego"][0], 10.0, atol=1e-4)
+
+
+def test_reward_is_the_rl_reward_with_its_scale_and_terms():
+    """The env scores with magnified.rl.rewards.Reward: reward.scale = 0 leaves no reward, and an optional
+    term (comfort) shows up in the reward and in info, as it does for RLFT."""
+    scene = scene_with_overlap_at(t=3)
+    zero = load_config(None, ["reward.scale=0.0"])
+    env = gym.make("magnified/LogReplay-v0", scenes=[scene], config=zero)
+    env.reset(seed=0)
+    _, reward, _, _, info = env.step(_straight_plan(10.0))
+    assert info["overlap"] > 0 and reward == 0.0
+    comfort = load_config(None, ["reward.comfort=0.1"])
+    env = gym.make("magnified/LogReplay-v0", scenes=[straight_road_scene()], config=comfort)
+    env.reset(seed=0)
+    _, reward, _, _, info = env.step(_straight_plan(25.0))  # a jump from 10 m/s to 25 m/s: jerk
+    assert info["reward_comfort"] < 0 and reward == pytest.approx(sum(v for k, v in info.items() if k.startswith("reward_")))

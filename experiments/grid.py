@@ -1,0 +1,77 @@
+"""The paper's grid as data: its SFT and RLFT variants, sweeps, steps and where each cell writes."""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from magnified.io.checkpoint import latest_checkpoint
+
+SFT_VARIANTS: dict[str, tuple[str, ...]] = {
+    "sft": (),
+    "blackout": ("raster.blackout=true",),
+    "no_route": ("prompt.use_route=false",),
+}
+SFT_LABELS = {"sft": "SFT", "blackout": "SFT, blackout images", "no_route": "SFT, without route"}
+DEFAULT_RLFT = "w_o=0.5"
+NO_REWARD = "no_reward"
+RLFT_VARIANTS: dict[str, tuple[str, ...]] = {
+    "w_o=0": ("reward.w_o=0.0",),
+    "w_o=0.25": ("reward.w_o=0.25",),
+    DEFAULT_RLFT: ("reward.w_o=0.5",),
+    "w_o=0.75": ("reward.w_o=0.75",),
+    "w_o=1": ("reward.w_o=1.0",),
+    "alpha=0": ("rl.alpha=0.0",),
+    "alpha=0.1": ("rl.alpha=0.1",),
+    "alpha=0.3": ("rl.alpha=0.3",),
+    "alpha=0.5": ("rl.alpha=0.5",),
+    # Sequence level puts the summed cost on the last token; it needs gamma = 1 (the default) to reach the others.
+    "sequence": ("reward.level=sequence", "rl.gamma=1.0"),
+    # The control: the default cell's 40 updates with every reward 0. What it changes against SFT is what the
+    # update does with no signal (the fresh value head's errors, whitened, and the sampling noise).
+    NO_REWARD: ("reward.scale=0.0",),
+}
+DEFAULT_ALPHA = "0.7"  # configs/default.toml's rl.alpha: the DEFAULT_RLFT cell is the alpha sweep's 0.7
+W_O_SWEEP = ("w_o=0", "w_o=0.25", DEFAULT_RLFT, "w_o=0.75", "w_o=1")
+ALPHA_SWEEP = ("alpha=0", "alpha=0.1", "alpha=0.3", "alpha=0.5", DEFAULT_RLFT)
+LEVEL_SWEEP = (DEFAULT_RLFT, "sequence")
+ABLATION_COLUMNS = (("ade_8s", "ADE@8s [m]"), ("overlap_rate", "Overlap Rate"), ("offroad_rate", "Off-Road Rate"),
+                    ("route_progress", "Route Progress"), ("parse_failure_rate", "Parse failures"))
+OPEN_LOOP_K = 80  # re-plan period = the 8 s horizon at 10 Hz: the t0 plan is executed, i.e. open loop
+
+
+@dataclasses.dataclass
+class Step:
+    """One command of the grid. `out` is its directory; `done` marks it finished; `needs` are step names."""
+
+    name: str
+    argv: list[str]
+    out: Path
+    needs: tuple[str, ...] = ()
+    resumable: bool = False
+    companion: list[str] | None = None  # a command that runs beside argv (the actors of a distributed RLFT)
+    actors: int = 0  # actor processes the companion starts; recorded in DONE for the report
+
+    @property
+    def done(self) -> Path:
+        return self.out / "DONE"
+
+
+def sft_dir(root: Path, variant: str, seed: int) -> Path:
+    return root / "sft" / f"{variant}_s{seed}"
+
+
+def rlft_dir(root: Path, variant: str, seed: int) -> Path:
+    return root / "rlft" / f"{variant.replace('=', '')}_s{seed}"
+
+
+def eval_dir(root: Path, name: str, seed: int | None, loop: str) -> Path:
+    tag = name.replace("=", "").replace("/", "_")
+    return root / "eval" / loop / (tag if seed is None else f"{tag}_s{seed}")
+
+
+def final_checkpoint(run: Path) -> Path:
+    """The newest checkpoint of a finished run (the run's last step)."""
+    ckpt = latest_checkpoint(run)
+    if ckpt is None:
+        raise FileNotFoundError(f"{run}: no checkpoint; was the run finished?")
+    return ckpt
