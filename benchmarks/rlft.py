@@ -20,7 +20,8 @@ sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 
-from magnified.io.checkpoint import latest_checkpoint, load_checkpoint  # noqa: E402
+from magnified.io.checkpoint import latest_checkpoint  # noqa: E402
+from magnified.policy.loading import load_checkpoint
 from magnified.config import load_config  # noqa: E402
 from experiments.launch import child_env as launch_env, free_port, loopback_args  # noqa: E402
 from magnified.io.archive import iter_archive

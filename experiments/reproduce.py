@@ -22,7 +22,6 @@ results.json, and the w_o trade-off plot.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import shlex

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import logging
 import signal
@@ -16,8 +15,8 @@ import torch
 from magnified.rl.batch import rollouts_to_batch
 from magnified.rl.update import RLFTLearner, frozen_copy, reset_value_head
 from magnified.io.archive import ArchiveWriter
-from magnified.io.checkpoint import (checkpoint_dir, latest_checkpoint, load_checkpoint, load_optimizer_state,
-                                  read_state, save_checkpoint)
+from magnified.io.checkpoint import checkpoint_dir, latest_checkpoint, load_optimizer_state, read_state, save_checkpoint
+from magnified.policy.loading import load_checkpoint
 from magnified.config import Config, rlft_config, to_dict
 from magnified.io.rollout import RolloutData
 from magnified.io.weights import pack_weights

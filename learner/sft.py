@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from magnified.io.checkpoint import (CheckpointError, checkpoint_dir, latest_checkpoint, load_checkpoint,
-                                  load_optimizer_state, load_train_weights, restore_rng, save_checkpoint)
+from magnified.io.checkpoint import (CheckpointError, checkpoint_dir, latest_checkpoint, load_optimizer_state, load_train_weights, restore_rng, save_checkpoint)
+from magnified.policy.loading import load_checkpoint
 from magnified.config import Config, SFTConfig
 from magnified.inputs.example import collate, make_example
 from magnified.metrics.planning import ade_fde, logged_future

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from magnified.config import ConfigError, load_config, to_toml
+from magnified.config import to_toml
 
 STEP_DIR = re.compile(r"^step_(\d{7,})$")
 OPTIMIZER_META = "magnified_optimizer"

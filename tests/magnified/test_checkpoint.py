@@ -7,8 +7,8 @@ import pytest
 import torch
 from safetensors import safe_open
 
-from magnified.io.checkpoint import (CheckpointError, capture_rng, checkpoint_dir, latest_checkpoint, load_checkpoint,
-                                  load_optimizer_state, restore_rng, save_checkpoint)
+from magnified.io.checkpoint import (CheckpointError, capture_rng, checkpoint_dir, latest_checkpoint, load_optimizer_state, restore_rng, save_checkpoint)
+from magnified.policy.loading import load_checkpoint
 from magnified.config import load_config
 from magnified.policy.base import sft_loss
 from magnified.policy.registry import build_policy

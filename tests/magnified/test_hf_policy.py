@@ -6,7 +6,8 @@ import torch
 
 transformers = pytest.importorskip("transformers")
 
-from magnified.io.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
+from magnified.policy.loading import load_checkpoint  # noqa: E402
+from magnified.io.checkpoint import save_checkpoint
 from magnified.config import load_config  # noqa: E402
 from magnified.policy.hf import HFPolicy  # noqa: E402
 from magnified.inputs.tokenizer import build_tokenizer  # noqa: E402
@@ -86,7 +87,7 @@ def test_checkpoint_round_trip(setup, tmp_path):
     d = save_checkpoint(tmp_path / "ck", policy, tok, cfg, {"step": 4})
     assert (d / "hf_config.json").is_file() and (d / "hf_policy.json").is_file()
     loaded = load_checkpoint(d, device="cpu")
-    p2, tok2, cfg2, state = loaded.policy, loaded.tokenizer, loaded.cfg, loaded.state
+    p2, cfg2, state = loaded.policy, loaded.cfg, loaded.state
     assert isinstance(p2, HFPolicy) and cfg2.model.backend == "hf" and state["step"] == 4
     target = torch.randint(4, tok.vocab_size, (3, 5))
     with torch.no_grad():
