@@ -14,7 +14,9 @@ from magnified.config import Config
 from magnified.policy.planner import ModelPlanner
 from magnified.rl.rewards import Reward
 from magnified.rl.scoring import collect_rollouts
-from magnified.transport.endpoints import ActorEndpoint, WeightsRefused, open_session, resolve_run
+from magnified.transport.endpoints import ActorEndpoint
+from magnified.io.weights_integrity import WeightsRefused
+from magnified.transport.session import open_session, resolve_run
 from magnified.io.weights import unpack_weights
 from magnified.policy.loading import policy_from_weights
 from sim.scenes.womd import SceneDataset

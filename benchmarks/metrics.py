@@ -11,7 +11,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 import shapely  # noqa: E402
 
-from magnified.metrics.geometry import EdgeIndex, box_corners, plan_headings  # noqa: E402
+from magnified.metrics.edges import EdgeIndex  # noqa: E402
+from magnified.metrics.geometry import box_corners, plan_headings
 from magnified.metrics.planning import offroad, overlap_counts  # noqa: E402
 
 DT = 0.1  # [s]

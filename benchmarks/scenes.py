@@ -12,7 +12,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script from anywhere
 
-from magnified.types.scene import FeatureKind, MapFeature, Roadgraph, Scene, Tracks  # noqa: E402
+from magnified.types.roadgraph import FeatureKind, MapFeature, Roadgraph  # noqa: E402
+from magnified.types.scene import Scene, Tracks
 from sim.scenes.tfrecord import iter_records  # noqa: E402
 from sim.scenes.womd import iter_scenes, write_scenes  # noqa: E402
 from sim.scenes.synthetic.generate import generate_scenes

@@ -19,7 +19,8 @@ from magnified.config import load_config  # noqa: E402
 from sim import simulator  # noqa: E402
 from sim.eval.closed_loop import EvalSettings, Timing, evaluate_batch  # noqa: E402
 from sim.eval.results import closed_loop_record
-from sim.scenes.highway.adapter import make_env, record_episode  # noqa: E402
+from sim.scenes.highway.adapter import make_env  # noqa: E402
+from sim.scenes.highway.recording import record_episode
 from sim.eval.baselines import make_planner  # noqa: E402
 from magnified.io.checkpoint import checkpoint_dir, save_checkpoint
 from magnified.policy.registry import build_policy

@@ -22,7 +22,8 @@ import zenoh  # noqa: E402
 
 from magnified.config import TransportConfig  # noqa: E402
 from magnified.io.rollout import RolloutLimits, decode_rollouts, encode_rollouts, example_rollout  # noqa: E402
-from magnified.transport.endpoints import ActorEndpoint, LearnerEndpoint, open_session  # noqa: E402
+from magnified.transport.endpoints import ActorEndpoint, LearnerEndpoint  # noqa: E402
+from magnified.transport.session import open_session
 from magnified.config import load_config
 from magnified.policy.registry import build_policy
 from magnified.inputs.tokenizer import build_tokenizer

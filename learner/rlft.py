@@ -21,7 +21,8 @@ from magnified.config import Config, rlft_config, to_dict
 from magnified.io.rollout import RolloutData
 from magnified.io.weights import pack_weights
 from magnified.io.rollout import RolloutLimits
-from magnified.transport.endpoints import LearnerEndpoint, open_session
+from magnified.transport.endpoints import LearnerEndpoint
+from magnified.transport.session import open_session
 from learner.serial import SerialEndpoint
 from sim.scenes.womd import SceneDataset
 

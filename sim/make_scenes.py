@@ -30,7 +30,7 @@ def _synthetic(num_scenes: int, seed: int, env_id: str) -> Iterator[Scene]:
 
 
 def _highway(num_scenes: int, seed: int, env_id: str) -> Iterator[Scene]:
-    from sim.scenes.highway.adapter import record_scenes  # imported lazily: highway-env is heavy
+    from sim.scenes.highway.recording import record_scenes  # imported lazily: highway-env is heavy
     return record_scenes(env_id, num_scenes, seed)
 
 

@@ -7,7 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from magnified.types.route import with_route
-from magnified.types.scene import Route, Scene, TrafficLights, Tracks
+from magnified.types.scene import Route, Scene, Tracks
+from magnified.types.roadgraph import TrafficLights
 from sim.agents import AGENT_MODELS, IDMState, idm_init, idm_step, log_replay
 
 SIM_HZ = 10.0  # [Hz] simulation rate (WOMD's log rate)

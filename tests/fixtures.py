@@ -8,8 +8,9 @@ from typing import Sequence
 import numpy as np
 
 from magnified.types.route import with_route
-from magnified.types.scene import (FeatureKind, Frame, LaneType, MapFeature, ObjectType, RoadEdgeType, Roadgraph, Scene,
-                             TrafficLights, Tracks)
+from magnified.types.roadgraph import FeatureKind, LaneType, MapFeature, RoadEdgeType, Roadgraph, TrafficLights
+from magnified.types.frame import Frame
+from magnified.types.scene import ObjectType, Scene, Tracks
 
 NUM_STEPS = 91  # WOMD: 9.1 s at 10 Hz
 CURRENT = 10  # WOMD current_time_index

@@ -7,7 +7,8 @@ import numpy as np
 
 from magnified.config import PromptConfig
 from magnified.types.route import sample_route, with_route
-from magnified.types.scene import Scene, wrap_angle
+from magnified.types.scene import Scene
+from magnified.types.frame import wrap_angle
 from magnified.inputs.codec import COORD_SEPARATOR, WAYPOINT_SEPARATOR, format_number
 
 # The fixed sentence pieces, in order. The built-in tokenizer has each one as a single token.

@@ -5,7 +5,9 @@ import cv2
 import numpy as np
 
 from magnified.config import RasterConfig
-from magnified.types.scene import FeatureKind, Frame, Scene
+from magnified.types.roadgraph import FeatureKind
+from magnified.types.frame import Frame
+from magnified.types.scene import Scene
 
 SHIFT = 4  # sub-pixel bits of cv2 drawing: coordinates are passed multiplied by 2**SHIFT
 LINE_WIDTH_M = 0.3  # [m] drawn width of map lines and trails (at least 1 px)

@@ -7,7 +7,8 @@ from typing import Callable, Mapping
 import numpy as np
 
 from magnified.config import RewardConfig
-from magnified.metrics.planning import PlanCosts, kinematic_flags, route_arc_length
+from magnified.metrics.planning import PlanCosts, route_arc_length
+from magnified.metrics.kinematics import kinematic_flags
 
 
 class RewardError(ValueError):

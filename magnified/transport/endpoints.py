@@ -14,10 +14,8 @@ import zenoh
 
 from magnified.io.rollout import RolloutData, RolloutLimits, decode_from_key, encode_rollouts, messages
 from magnified.io.weights_integrity import WeightsRefused, safetensors_header, verify_weights, weights_info
-from magnified.transport.session import (ROLES, LearnerNotFound, TransportError, access_control, actor_key,
-                                     check_name, find_learner_runs, learner_key, open_session, resolve_run,
-                                     rollouts_key, weights_key, weights_version_key, zenoh_config)
-from magnified.config import add_config_args, config_from_args
+from magnified.transport.session import (LearnerNotFound, actor_key,
+                                     check_name, learner_key, rollouts_key, weights_key, weights_version_key)
 
 log = logging.getLogger(__name__)
 
@@ -394,37 +392,3 @@ class ActorEndpoint:
     def __exit__(self, *exc) -> None:
         self.close()
 
-
-def main(argv: list[str] | None = None) -> int:
-    """`python -m magnified.transport router|runs`: run a Zenoh router, or list the runs with a live learner."""
-    import argparse
-    import signal
-
-
-    parser = argparse.ArgumentParser(prog="python -m magnified.transport", description=main.__doc__)
-    parser.add_argument("command", choices=("router", "runs"))
-    add_config_args(parser)
-    args = parser.parse_args(argv)
-    cfg = config_from_args(args).transport
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s", datefmt="%H:%M:%S")
-    if args.command == "runs":
-        with open_session(cfg, "actor") as session:
-            print("\n".join(find_learner_runs(session)) or "no live learner")
-        return 0
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    with open_session(cfg, "router"):
-        log.info("zenoh router listening on %s (Ctrl-C stops it)", ", ".join(cfg.listen))
-        stop.wait()
-    return 0
-
-
-__all__ = ["ROLES", "ActorEndpoint", "IntakeStats", "LearnerEndpoint", "LearnerNotFound", "TransportError", "WeightsRefused",
-           "access_control", "actor_key", "check_name", "find_learner_runs", "learner_key", "open_session", "resolve_run",
-           "rollouts_key", "safetensors_header", "verify_weights", "weights_info", "weights_key",
-           "weights_version_key", "zenoh_config"]
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

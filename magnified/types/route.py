@@ -5,7 +5,8 @@ import dataclasses
 
 import numpy as np
 
-from magnified.types.scene import FeatureKind, Route, Scene
+from magnified.types.roadgraph import FeatureKind
+from magnified.types.scene import Route, Scene
 
 MAX_PROJECTION_M = 4.0  # [m] farther than this from any lane centre, the logged point itself is used
 

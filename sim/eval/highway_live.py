@@ -1,6 +1,6 @@
 """Closed loop on live highway-env episodes through sim.scenes.highway.adapter.HighwayAdapter (reactive highway-env traffic).
 
-Each episode seed is first recorded with highway-env's own IDM/MOBIL ego (sim.scenes.highway.adapter.record_episode):
+Each episode seed is first recorded with highway-env's own IDM/MOBIL ego (sim.scenes.highway.recording.record_episode):
 that recording is the log for open-loop scoring and for ADE / log divergence. The same seed is then
 replayed live: the adapter reaches the log's current time (index 10) in the same state, and the
 planner drives the ego from there while highway-env's IDM traffic reacts to it. Episodes whose
@@ -15,10 +15,12 @@ import numpy as np
 from magnified.metrics.geometry import box_corners
 from magnified.metrics.planning import logged_future
 from magnified.policy.base import Planner
-from magnified.types.scene import Frame, Scene
+from magnified.types.frame import Frame
+from magnified.types.scene import Scene
 from sim.eval.closed_loop import EvalSettings, Timing, open_loop_records, replan_loop
 from sim.eval.results import SceneResult, score_executed
-from sim.scenes.highway.adapter import CURRENT_INDEX, HighwayAdapter, make_env, record_episode
+from sim.scenes.highway.adapter import CURRENT_INDEX, HighwayAdapter, make_env
+from sim.scenes.highway.recording import record_episode
 
 
 def _others_now(adapter: HighwayAdapter) -> tuple[np.ndarray, np.ndarray]:

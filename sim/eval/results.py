@@ -6,8 +6,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from magnified.metrics.geometry import box_corners
-from magnified.metrics.planning import (Masked, PlanCosts, ade_fde, aggregate, kinematic_infeasibility, logged_future,
-                                        metric_record, road_edge_index, route_progress, score_plans_against)
+from magnified.metrics.masked import Masked
+from magnified.metrics.planning import (PlanCosts, ade_fde, aggregate, logged_future, metric_record, road_edge_index, route_progress, score_plans_against)
+from magnified.metrics.kinematics import kinematic_infeasibility
 from magnified.types.scene import Scene
 from sim import simulator
 

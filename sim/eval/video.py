@@ -7,10 +7,12 @@ import cv2
 import numpy as np
 
 from magnified.metrics.geometry import box_corners, boxes_overlap
-from magnified.types.scene import FeatureKind, Frame
+from magnified.types.roadgraph import FeatureKind
+from magnified.types.frame import Frame
 from sim.simulator import SimState
 
-from magnified.io.archive import BEV_TOPIC, PLAN_TOPIC, descriptor_set, foxglove_messages
+from magnified.io.archive import BEV_TOPIC, PLAN_TOPIC
+from magnified.io.foxglove import descriptor_set, foxglove_messages
 
 FRAME_PX = 512  # [px] video side (a multiple of 16, as H.264 wants)
 VIEW_M = 80.0  # [m] side of the square the video shows, centred on the ego

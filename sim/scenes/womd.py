@@ -14,8 +14,9 @@ from google.protobuf.message import DecodeError
 
 from magnified.io.protos import load_messages
 from magnified.types.route import build_route
-from magnified.types.scene import (FeatureKind, MapFeature, Roadgraph, Scene, SceneError, Tracks,
-                             TrafficLights)
+from magnified.types.roadgraph import FeatureKind, MapFeature, Roadgraph, TrafficLights
+from magnified.types.scene import Scene, Tracks
+from magnified.types.frame import SceneError
 from sim.scenes.tfrecord import BadRecords, TFRecordError, index_records, iter_records, read_record, write_records
 
 PROTO_PATH = Path(__file__).resolve().parent / "protos" / "scenario.proto"

@@ -62,7 +62,8 @@ def test_actor_sessions_do_not_send_through_shared_memory():
 @pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="reads /proc/self/maps (Linux)")
 def test_learner_maps_nothing_per_killed_actor():
     from magnified.io.rollout import RolloutLimits
-    from magnified.transport.endpoints import LearnerEndpoint, open_session
+    from magnified.transport.endpoints import LearnerEndpoint
+    from magnified.transport.session import open_session
 
     port, per_actor, generations = free_port(), 20, 4
     with open_session(_transport(port), "learner") as session, \

@@ -11,8 +11,8 @@ import pytest
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.stream_reader import StreamReader
 
-from magnified.io.archive import (BEV_TOPIC, PLAN_TOPIC, ROLLOUTS_TOPIC, ArchiveError, ArchiveWriter, archive_files,
-                               classes_from_schema, iter_archive, summarize)
+from magnified.io.archive import (BEV_TOPIC, PLAN_TOPIC, ROLLOUTS_TOPIC, ArchiveError, ArchiveWriter, archive_files, iter_archive, summarize)
+from magnified.io.foxglove import classes_from_schema
 from magnified.io.rollout import example_rollout
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 import shapely
 
-from magnified.metrics import geometry
-from magnified.metrics.geometry import (EdgeIndex, box_corners, box_frames, boxes_overlap, frame_rows, frames_overlap,
-                                overlapping_pairs, plan_headings, signed_distance_to_edges)
+from magnified.metrics import edges, geometry
+from magnified.metrics.edges import EdgeIndex, signed_distance_to_edges
+from magnified.metrics.geometry import (box_corners, box_frames, boxes_overlap, frame_rows, frames_overlap, overlapping_pairs, plan_headings)
 from tests.fixtures import convex_polygon, ring_segments
 
 
@@ -147,12 +147,12 @@ def test_cell_path_equals_dense_path():
     segs = np.concatenate([np.stack([lower[:-1], lower[1:]], 1), np.stack([upper[:-1], upper[1:]], 1), long_edges])
     pts = np.concatenate([np.stack([rng.uniform(-60, 160, 2000), rng.uniform(-12, 12, 2000)], 1),
                           rng.uniform(-300, 300, (100, 2))])  # far points fall back to every segment
-    assert len(pts) * len(segs) > geometry._BRUTE_FORCE_PAIRS
+    assert len(pts) * len(segs) > edges._BRUTE_FORCE_PAIRS
     fast = signed_distance_to_edges(pts, segs)  # above the dense threshold: cell pruning
-    dense = np.concatenate([geometry._nearest_signed(pts[i:i + 100], segs) for i in range(0, len(pts), 100)])
+    dense = np.concatenate([edges._nearest_signed(pts[i:i + 100], segs) for i in range(0, len(pts), 100)])
     np.testing.assert_array_equal(fast, dense)
     with_nan = signed_distance_to_edges(np.array([[np.nan, 0.0], [0.0, 0.0]]), EdgeIndex(segs))
-    assert np.isnan(with_nan[0]) and with_nan[1] == geometry._nearest_signed(np.zeros((1, 2)), segs)[0]
+    assert np.isnan(with_nan[0]) and with_nan[1] == edges._nearest_signed(np.zeros((1, 2)), segs)[0]
 
 
 def test_signed_distance_shapes_and_errors():

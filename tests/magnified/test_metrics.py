@@ -6,12 +6,12 @@ import pytest
 import shapely
 
 from magnified.metrics import planning as metrics
-from magnified.metrics.geometry import EdgeIndex, box_corners, plan_headings
-from magnified.metrics.planning import (METRIC_KEYS, Masked, ade_fde, aggregate, kinematic_flags, kinematic_infeasibility,
-                               offroad,
-                               overlap_counts, road_edge_index, route_progress, scene_metrics, score_plans,
-                               score_plans_against)
-from magnified.types.scene import FeatureKind, Roadgraph
+from magnified.metrics.edges import EdgeIndex
+from magnified.metrics.geometry import box_corners, plan_headings
+from magnified.metrics.planning import (METRIC_KEYS, ade_fde, aggregate, offroad, overlap_counts, road_edge_index, route_progress, scene_metrics, score_plans, score_plans_against)
+from magnified.metrics.masked import Masked
+from magnified.metrics.kinematics import kinematic_flags, kinematic_infeasibility
+from magnified.types.roadgraph import FeatureKind, Roadgraph
 from tests.fixtures import (DT, EGO_LENGTH, EGO_WIDTH, constant_velocity_plan, convex_polygon, ring_segments,
                             lead_braking_scene, logged_plan, scene_offroad_at, scene_with_overlap_at,
                             straight_road_scene)

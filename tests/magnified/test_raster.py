@@ -6,7 +6,7 @@ import pytest
 
 from magnified.config import RasterConfig
 from magnified.inputs.raster import BOX_VALUE, CROSSWALK_VALUE, ROAD_VALUES, PixelMap, render, render_batch
-from magnified.types.scene import FeatureKind, MapFeature, Roadgraph
+from magnified.types.roadgraph import FeatureKind, MapFeature, Roadgraph
 from tests.fixtures import AgentSpec, straight_road_scene
 
 CFG = RasterConfig(raster_px=128, meters_per_px=0.5, history_steps=10)

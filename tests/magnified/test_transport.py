@@ -88,7 +88,9 @@ def _learner(session, run, cmd):
 
 def _actor(session, run, cmd, actor_id):
     from magnified.io.rollout import example_rollout
-    from magnified.transport.endpoints import ActorEndpoint, WeightsRefused, find_learner_runs, resolve_run
+    from magnified.transport.endpoints import ActorEndpoint
+    from magnified.io.weights_integrity import WeightsRefused
+    from magnified.transport.session import find_learner_runs, resolve_run
 
     with ActorEndpoint(session, run, actor_id) as ep:
         yield {"ready": True}
@@ -122,7 +124,8 @@ def _actor(session, run, cmd, actor_id):
 
 def _rogue(session, run, cmd):
     """A fake learner: its liveliness token and a weights queryable serving whatever it is told to."""
-    from magnified.transport.endpoints import learner_key, weights_info, weights_key
+    from magnified.transport.session import learner_key, weights_key
+    from magnified.io.weights_integrity import weights_info
 
     served = {}
 
@@ -153,7 +156,7 @@ def _router(cmd):
 def worker_main(argv: list[str]) -> None:
     import logging
 
-    from magnified.transport.endpoints import open_session
+    from magnified.transport.session import open_session
 
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(process)d %(name)s %(message)s")
     role, ports, run = argv[0], [int(p) for p in argv[1].split(",")], argv[2]
@@ -492,7 +495,7 @@ def test_router_access_control_only_lets_actors_publish_and_the_learner_serve(wo
 
 
 def test_session_config_is_checked():
-    from magnified.transport.endpoints import TransportError, zenoh_config
+    from magnified.transport.session import TransportError, zenoh_config
 
     cfg = zenoh_config(transport_config(7447), "actor")
     assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
@@ -509,12 +512,12 @@ def test_session_config_is_checked():
     with pytest.raises(TransportError, match="together"):
         zenoh_config(transport_config(7447, user="actor"), "actor")
     with pytest.raises(ValueError, match="run"):
-        from magnified.transport.endpoints import check_name
+        from magnified.transport.session import check_name
         check_name("a/b", "run")
 
 
 def test_safetensors_check_refuses_everything_else():
-    from magnified.transport.endpoints import WeightsRefused, safetensors_header, verify_weights, weights_info
+    from magnified.io.weights_integrity import WeightsRefused, safetensors_header, verify_weights, weights_info
 
     blob = make_weights(0.01, 2)
     assert safetensors_header(blob)["__metadata__"]["policy_version"] == "2"

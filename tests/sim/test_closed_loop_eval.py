@@ -54,7 +54,7 @@ def test_cli_subprocess_writes_a_playable_mp4_and_a_foxglove_mcap(scenes_dir, tm
     import imageio.v2 as imageio
     from mcap.reader import make_reader
 
-    from magnified.io.archive import classes_from_schema
+    from magnified.io.foxglove import classes_from_schema
 
     out = tmp_path / "eval"
     env = dict(os.environ, OMP_NUM_THREADS="1", MPLBACKEND="Agg")

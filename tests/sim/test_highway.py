@@ -3,9 +3,11 @@ import numpy as np
 import pytest
 from highway_env.vehicle.behavior import IDMVehicle
 
-from magnified.types.scene import FeatureKind, LaneType
+from magnified.types.roadgraph import FeatureKind, LaneType
 from magnified.inputs.codec import upsample
-from sim.scenes.highway.adapter import HighwayAdapter, flip, lane_xy, make_env, record_episode, record_scenes
+from sim.scenes.highway.adapter import HighwayAdapter, make_env
+from sim.scenes.highway.roads import flip, lane_xy
+from sim.scenes.highway.recording import record_episode, record_scenes
 from sim.scenes.womd import decode_scene, encode_scene
 
 ENVS = ["highway-v0", "merge-v0", "roundabout-v0", "intersection-v0"]

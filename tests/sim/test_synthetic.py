@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import shapely
 
-from magnified.types.scene import FeatureKind, ObjectType, Scene
+from magnified.types.roadgraph import FeatureKind
+from magnified.types.scene import ObjectType, Scene
 from sim.scenes.synthetic.generate import (LAYOUTS, SDC_CLEARANCE_M, SDC_EDGE_MARGIN_M, generate_scene, generate_scenes, layout_of,
                            register_layout)
 from sim.scenes.womd import decode_scene, encode_scene

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from magnified.types.route import build_route
-from magnified.types.scene import (FeatureKind, Frame, MapFeature, Roadgraph, Scene, SceneError, Tracks,
-                             TrafficLights)
+from magnified.types.roadgraph import FeatureKind, MapFeature, Roadgraph, TrafficLights
+from magnified.types.frame import Frame, SceneError
+from magnified.types.scene import Scene, Tracks
 from sim.scenes.tfrecord import TFRecordError, write_records
 from sim.scenes.womd import (BadRecords, SceneDataset, ScenarioDecodeError, decode_scene, encode_scene,
                       iter_scenes, messages, resolve_paths, scene_to_proto, write_scenes)

@@ -1,4 +1,4 @@
-"""highway-env adapter: live episodes as Scenes, plan-following ego stepping, WOMD-format recording.
+"""highway-env adapter: live episodes as Scenes and plan-following ego stepping (recording: recording.py).
 
 Frames. highway-env draws its world on a screen whose y axis points down, so in its own numbers
 a lane's lateral +y (`lane.position(s, +d)`) is the RIGHT of travel, lane 0 of a highway is the
@@ -7,8 +7,7 @@ mirror image. Every Scene here is therefore highway-env's world with y negated: 
 headings -h, velocities (vx, -vy). Distances, boxes and overlaps are unchanged; traffic keeps to
 the right, roundabouts turn counter-clockwise, and +y is left of travel, as in WOMD.
 
-Map. The road network becomes a Roadgraph in sim.scenes.highway.roads (network_roadgraph); its names are
-re-exported here.
+Map. The road network becomes a Roadgraph in sim.scenes.highway.roads (network_roadgraph).
 
 Time. The adapter steps 0.1 s per step (simulation_frequency a multiple of 10 Hz, policy 10 Hz)
 by calling `road.act(); road.step(dt)` itself, plus the env's own per-step hook (intersection-v0
@@ -18,11 +17,10 @@ spawns and removes vehicles). highway-env keeps no history, so the adapter recor
 """
 from __future__ import annotations
 
-import dataclasses
 import warnings
 from collections import deque
 from dataclasses import dataclass
-from typing import Callable, Iterator
+from typing import Callable
 
 import gymnasium as gym
 import highway_env  # noqa: F401  (registers the envs)
@@ -30,13 +28,13 @@ import numpy as np
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.objects import Landmark, Obstacle
 
-from magnified.types.route import build_route
-from magnified.types.scene import Frame, LaneType, ObjectType, Roadgraph, Route, Scene, Tracks, wrap_angle
 from magnified.inputs.codec import upsample
+from magnified.types.frame import Frame, wrap_angle
+from magnified.types.roadgraph import LaneType, Roadgraph
+from magnified.types.scene import ObjectType, Route, Scene, Tracks
 from sim.dynamics import get_dynamics
-from sim.scenes.highway.roads import (COARSE_SPACING_M, EDGE_ID0, JOIN_EXTENSION_M, JOIN_FLUSH_M, JOIN_REACH_M,  # noqa: F401
-                             LANE_SPACING_M, LINE_ID0, LINE_TYPE, MIN_HOLE_AREA_M2, MPS_TO_MPH, UNION_EPS_M, flip,
-                             lane_xy, network_roadgraph)  # re-exported: callers import the map from sim.scenes.highway.adapter
+from sim.scenes.highway.roads import flip, network_roadgraph
+
 
 STEP_S = 0.1  # [s] one adapter step (WOMD's 10 Hz)
 NUM_STEPS = 91  # WOMD scenario length
@@ -378,62 +376,3 @@ class HighwayAdapter:
 
     def close(self) -> None:
         self.env.close()
-
-
-# ----------------------------------------------------------------------------- recording
-
-
-def record_episode(env, env_id: str, episode_seed: int, num_steps: int = NUM_STEPS, map_margin_m: float = 100.0,
-                   agent_radius_m: float = 100.0, scenario_id: str | None = None) -> Scene | None:
-    """One episode driven by highway-env's IDM/MOBIL ego as a WOMD-format Scene, or None when the ego
-    crashed or left the road (highway-env's own flags), which stops the episode at once."""
-    ego = reset_env(env, episode_seed)
-    ids = TrackIds()
-    snaps = [snapshot(env, ego, ids)]
-    for _ in range(num_steps - 1):
-        if snaps[-1].crashed or not snaps[-1].on_road:
-            return None
-        advance(env)
-        snaps.append(snapshot(env, ego, ids))
-    if snaps[-1].crashed or not snaps[-1].on_road:
-        return None
-    tracks = tracks_from_snapshots(snaps, num_steps, 0, agent_radius_m)
-    ego_xy = tracks.xy[0]
-    lo, hi = ego_xy.min(axis=0) - map_margin_m, ego_xy.max(axis=0) + map_margin_m
-    roadgraph = network_roadgraph(env.unwrapped.road.network, env_spec(env_id).lane_type, (*lo, *hi))
-    scene = Scene(scenario_id=scenario_id or f"{env_id}-episode{episode_seed}",
-                  timestamps_s=np.arange(num_steps) * STEP_S, current_time_index=CURRENT_INDEX, sdc_index=0,
-                  tracks=tracks, roadgraph=roadgraph)
-    scene = dataclasses.replace(scene, route=build_route(scene))
-    scene.validate()
-    return scene
-
-
-def record_scenes(env_id: str, num_scenes: int, seed: int, config_overrides: dict | None = None, *,
-                  num_steps: int = NUM_STEPS, max_attempts: int | None = None,
-                  map_margin_m: float = 100.0, agent_radius_m: float = 100.0) -> Iterator[Scene]:
-    """num_scenes clean 91-step scenes (10 Hz, current index 10) of env_id, deterministic per seed.
-
-    Episode k of the attempt sequence uses env seed seed * 1_000_003 + k; episodes where the ego
-    crashes or leaves the road are skipped. Raises RuntimeError after max_attempts (default
-    10 * num_scenes + 10) tries without enough clean episodes.
-    """
-    if num_steps <= CURRENT_INDEX:
-        raise ValueError(f"record_scenes: num_steps must exceed {CURRENT_INDEX}, got {num_steps}")
-    env = make_env(env_id, config_overrides)
-    limit = max_attempts if max_attempts is not None else 10 * num_scenes + 10
-    made = attempt = 0
-    try:
-        while made < num_scenes:
-            if attempt >= limit:
-                raise RuntimeError(f"record_scenes({env_id!r}, seed={seed}): only {made} of {num_scenes} episodes "
-                                   f"kept the ego crash-free and on the road in {attempt} attempts")
-            episode_seed = seed * 1_000_003 + attempt
-            attempt += 1
-            scene = record_episode(env, env_id, episode_seed, num_steps, map_margin_m, agent_radius_m,
-                                   scenario_id=f"{env_id}-seed{seed}-{made:05d}")
-            if scene is not None:
-                made += 1
-                yield scene
-    finally:
-        env.close()

@@ -23,7 +23,8 @@ import shapely
 from highway_env.road.lane import AbstractLane, CircularLane, LineType, SineLane, StraightLane
 from highway_env.road.road import RoadNetwork
 
-from magnified.types.scene import FeatureKind, LaneType, MapFeature, RoadEdgeType, RoadLineType, Roadgraph, wrap_angle
+from magnified.types.roadgraph import FeatureKind, LaneType, MapFeature, RoadEdgeType, RoadLineType, Roadgraph
+from magnified.types.frame import wrap_angle
 
 LANE_SPACING_M = 1.0  # [m] lane / line sample spacing
 COARSE_SPACING_M = 10.0  # [m] first pass when clipping long lanes to a box

@@ -11,7 +11,9 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from magnified.types.scene import Frame, MapFeature, Roadgraph, Scene, Tracks, TrafficLights, wrap_angle
+from magnified.types.frame import Frame, wrap_angle
+from magnified.types.roadgraph import MapFeature, Roadgraph, TrafficLights
+from magnified.types.scene import Scene, Tracks
 from sim.scenes.synthetic.intersection import intersection_draft
 from sim.scenes.synthetic.situations import road_draft
 from sim.scenes.synthetic.traffic import (DT, NUM_STEPS, SDC_CLEARANCE_M, SDC_EDGE_MARGIN_M, Draft, agent_corners,

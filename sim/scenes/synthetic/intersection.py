@@ -6,8 +6,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from magnified.types.scene import MapFeature, ObjectType, RoadEdgeType, TrafficLights
-from sim.scenes.synthetic.roads import LANE_STEP_M, EDGE_STEP_M, MapBuilder, Path, RoadLineType, arc, concat_paths, densify
+from magnified.types.roadgraph import MapFeature, RoadEdgeType, TrafficLights
+from magnified.types.scene import ObjectType
+from sim.scenes.synthetic.roads import LANE_STEP_M, EDGE_STEP_M, MapBuilder, RoadLineType
+from sim.scenes.synthetic.paths import Path, arc, concat_paths, densify
 from sim.scenes.synthetic.traffic import (FIRST, NUM_STEPS, Draft, Driver, Plan, _u, cyclist_size, driver, ped_size,
                                    sdc_size, vehicle_size)
 

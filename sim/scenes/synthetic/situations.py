@@ -9,7 +9,8 @@ from typing import Callable
 import numpy as np
 
 from magnified.types.scene import ObjectType
-from sim.scenes.synthetic.roads import Path, RampSpec, RoadMap, RoadSpec, build_road, densify
+from sim.scenes.synthetic.paths import Path, densify
+from sim.scenes.synthetic.roads import RampSpec, RoadMap, RoadSpec, build_road
 from sim.scenes.synthetic.traffic import (DT, FIRST, Draft, Driver, Plan, _u, cyclist_size, driver, ped_size, sdc_size,
                                    vehicle_size)
 

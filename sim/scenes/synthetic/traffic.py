@@ -6,9 +6,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from magnified.metrics.geometry import EdgeIndex, box_circles, box_corners, boxes_overlap, signed_distance_to_edges
-from magnified.types.scene import MapFeature, ObjectType, TrafficLights
-from sim.scenes.synthetic.roads import Path
+from magnified.metrics.edges import EdgeIndex, signed_distance_to_edges
+from magnified.metrics.geometry import box_circles, box_corners, boxes_overlap
+from magnified.types.roadgraph import MapFeature, TrafficLights
+from magnified.types.scene import ObjectType
+from sim.scenes.synthetic.paths import Path
 
 DT = 0.1  # [s] WOMD step
 NUM_STEPS = 91  # 9.1 s at 10 Hz
