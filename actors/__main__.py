@@ -17,8 +17,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--run", default="", help="run name to join (default: the single learner that is alive)")
     add_config_args(p)
     args = p.parse_args(argv)
+    reward_sets = [s for s in args.overrides if s.strip().startswith("reward.")]
+    if reward_sets:  # an actor scores with the reward config that comes with the learner's weights
+        print(f"error: --set {reward_sets[0]}: the learner's reward config wins (actors score with the one sent with "
+              f"its weights), set reward.* on python -m learner instead, actors command line", file=sys.stderr)
+        return 2
     cfg = config_from_args(args)
-    n = args.n or cfg.actor.num_actors
+    n = cfg.actor.num_actors if args.n is None else args.n
+    if n < 1:
+        print(f"error: --n {n}: at least one actor is needed, actors command line", file=sys.stderr)
+        return 2
     scenes = args.scenes or cfg.data.train_glob
     run = args.run or cfg.transport.run
 

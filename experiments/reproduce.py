@@ -82,10 +82,16 @@ def plan(args: argparse.Namespace) -> list[Step]:
                  *[f"--set={s}" for s in sets]],
                 out, (base,), resumable=True, actors=0 if serial else args.actors,
                 companion=None if serial else [*py, "-m", "actors", "--n", str(args.actors), "--run", out.name,
-                                               *scenes, *common, *seeds, *[f"--set={s}" for s in sets]]))
+                                               *scenes, *actor_sets(common), *seeds,
+                                               *actor_sets([f"--set={s}" for s in sets])]))
             loops = ("open", "closed") if variant == DEFAULT_RLFT else ("open",)
             evaluate(f"rlft_{variant}", seed, f"@{out}", (f"rlft/{out.name}",), loops)
     return steps
+
+
+def actor_sets(flags: list[str]) -> list[str]:
+    """The flags an actor takes: reward.* settings belong to the learner, which sends them with its weights."""
+    return [f for f in flags if not f.removeprefix("--set=").startswith("reward.")]
 
 
 def resolve(argv: list[str]) -> list[str]:

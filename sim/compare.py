@@ -6,11 +6,12 @@ import dataclasses
 import json
 import math
 import sys
-import warnings
 from pathlib import Path
 
 import numpy as np
-from scipy import stats
+
+from sim.eval.paired import (MEAN_METHOD, MIN_RESAMPLES, RATE_METHOD, MeanComparison, RateComparison, paired_mean,
+                             paired_rate)
 
 RATE_KEYS = ("overlap_rate", "offroad_rate", "parse_failure_rate", "kinematic_infeasibility_rate")  # 0/1 per scene
 CONTINUOUS_KEYS = ("ade_3s", "ade_5s", "ade_8s", "fde_3s", "fde_5s", "fde_8s", "overlap_count", "route_progress")
@@ -19,10 +20,6 @@ SECTIONS = ("open_loop", "closed_loop")  # the per-scene metric records
 SAMPLES = "samples"  # a per_scene line's optional means over K sampled plans
 SAMPLES_SECTION = "samples_open_loop"  # its section in the comparison
 TITLES = {"open_loop": "open loop", "closed_loop": "closed loop", SAMPLES_SECTION: "sampled plans, open loop"}
-CONFIDENCE = 0.95  # of every interval
-MIN_RESAMPLES = 2000  # bootstrap resamples per metric, at least (compare_dirs and the CLI)
-BOOTSTRAP_CHUNK = 4_000_000  # values per vectorised bootstrap batch (bounds memory on large evals)
-BCA_MAX_SCENES = 5000  # BCa's jackknife costs O(n^2); above this many scenes, percentile intervals (they converge)
 
 # DESIGN.md, "Claims": judged on the open-loop records.
 VERDICT_SECTION = "open_loop"
@@ -32,50 +29,9 @@ VERDICT_ADE_KEY = "ade_8s"
 VERDICT_MAX_ADE_RELATIVE = 0.10  # upper end of ADE@8s's relative-change interval, at most +10 %
 HOLDS, NOT_SHOWN = "holds", "not shown"
 
-RATE_METHOD = ("relative change = other rate / base rate - 1; its interval is the delta method on the log of the "
-               "ratio of paired proportions (Agresti, Categorical Data Analysis, matched pairs): "
-               "var = (fixed + broken) / (base failures * other failures); with no other failures the lower end is "
-               "-1 and the upper end uses 0.5 added to every cell; undefined (null) when the base rate is 0")
-MEAN_METHOD = ("paired bootstrap over scenes (scipy.stats.bootstrap, paired=True, BCa; percentile where BCa degenerates "
-               "or past BCA_MAX_SCENES scenes) of the mean difference and of difference / base mean; a constant "
-               "difference d gives (d, d)")
-
 
 class CompareError(ValueError):
     """Bad input; the message reads `<what>, <where>`."""
-
-
-@dataclasses.dataclass(frozen=True)
-class RateComparison:
-    """A paired 0/1 outcome (1 = the scene fails) over the n scenes both sides define. fixed: base failed, other
-    passed; broken: base passed, other failed. relative_change = other_rate / base_rate - 1 (None when base_rate
-    is 0), relative_ci its 95 % interval (RATE_METHOD); mcnemar_p the exact two-sided McNemar p."""
-    n: int
-    base_rate: float | None
-    other_rate: float | None
-    difference: float | None  # other_rate - base_rate
-    relative_change: float | None
-    relative_ci: tuple[float, float] | None
-    fixed: int
-    broken: int
-    both_failed: int
-    both_passed: int
-    mcnemar_p: float
-
-
-@dataclasses.dataclass(frozen=True)
-class MeanComparison:
-    """A paired continuous metric (in its own units) over the n scenes where both sides are valid.
-    difference = mean(other - base); relative_change = difference / base_mean (None when base_mean is 0); each with a
-    95 % paired bootstrap interval (MEAN_METHOD); interval_method names how each interval was found."""
-    n: int
-    base_mean: float | None
-    other_mean: float | None
-    difference: float | None
-    difference_ci: tuple[float, float] | None
-    relative_change: float | None
-    relative_ci: tuple[float, float] | None
-    interval_method: str
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,95 +54,6 @@ class Comparison:
         d["verdict_checks"] = verdict_checks(self)
         d["verdict"] = verdict(self)
         return json.loads(json.dumps(d), parse_constant=lambda _: None)  # non-finite floats -> null, tuples -> lists
-
-
-def mcnemar_p(fixed: int, broken: int) -> float:
-    """Exact two-sided McNemar p-value from the discordant counts; 1.0 when there are none."""
-    if fixed + broken == 0:
-        return 1.0
-    return float(stats.binomtest(int(broken), int(fixed + broken), 0.5).pvalue)
-
-
-def _ratio_interval(both: int, fixed: int, broken: int) -> tuple[float, float] | None:
-    """95 % interval of other/base - 1 for paired proportions (RATE_METHOD)."""
-    base_fail, other_fail = both + fixed, both + broken
-    if base_fail == 0:
-        return None
-    z = float(stats.norm.ppf(0.5 + CONFIDENCE / 2))
-    if other_fail == 0:  # the ratio's estimate is 0, its log undefined: bound the upper end with 0.5 per cell
-        base_fail, other_fail, discordant = base_fail + 1.0, 1.0, fixed + broken + 1.0
-        return -1.0, math.exp(math.log(other_fail / base_fail) + z * math.sqrt(discordant / base_fail)) - 1.0
-    log_ratio = math.log(other_fail / base_fail)
-    se = math.sqrt((fixed + broken) / (base_fail * other_fail))
-    return math.exp(log_ratio - z * se) - 1.0, math.exp(log_ratio + z * se) - 1.0
-
-
-def _masked(base, other, valid) -> tuple[np.ndarray, np.ndarray]:
-    ok = slice(None) if valid is None else np.asarray(valid, bool)
-    return np.asarray(base, float)[ok], np.asarray(other, float)[ok]  # (n,), (n,)
-
-
-def paired_rate(base, other, valid=None) -> RateComparison:
-    """Compare per-scene 0/1 outcomes base (n,) and other (n,), over the scenes where valid (n,) bool is set."""
-    b, o = _masked(base, other, valid)
-    if not (np.isin(b, (0.0, 1.0)).all() and np.isin(o, (0.0, 1.0)).all()):
-        raise ValueError("a rate must be 0 or 1 per scene")
-    b, o = b.astype(bool), o.astype(bool)
-    n = len(b)
-    both, fixed, broken = int((b & o).sum()), int((b & ~o).sum()), int((~b & o).sum())
-    base_rate, other_rate = (float(b.mean()), float(o.mean())) if n else (None, None)
-    relative = None if not base_rate else other_rate / base_rate - 1.0
-    return RateComparison(n, base_rate, other_rate, None if n == 0 else other_rate - base_rate, relative,
-                          _ratio_interval(both, fixed, broken), fixed, broken, both, n - both - fixed - broken,
-                          mcnemar_p(fixed, broken))
-
-
-_STATISTICS = {"difference": lambda b, o, axis=-1: np.mean(o - b, axis=axis),  # (...,) over resamples
-               "relative": lambda b, o, axis=-1: np.mean(o - b, axis=axis) / np.mean(b, axis=axis)}
-
-
-def _bootstrap(statistic, b: np.ndarray, o: np.ndarray, seed: int, resamples: int):
-    """(95 % paired bootstrap interval, method) of statistic(b, o); (None, "undefined") where it is not finite."""
-    batch = max(1, BOOTSTRAP_CHUNK // len(b))
-    for method in ("BCa", "percentile") if len(b) <= BCA_MAX_SCENES else ("percentile",):
-        with warnings.catch_warnings(), np.errstate(all="ignore"):
-            warnings.simplefilter("ignore")
-            try:
-                res = stats.bootstrap((b, o), statistic, paired=True, vectorized=True, n_resamples=resamples,
-                                      batch=batch, confidence_level=CONFIDENCE, method=method,
-                                      rng=np.random.default_rng(seed))
-            except ValueError:
-                continue
-        lo, hi = (float(x) for x in res.confidence_interval)
-        if math.isfinite(lo) and math.isfinite(hi):
-            return (lo, hi), method
-    return None, "undefined"
-
-
-def paired_mean(base, other, valid=None, seed: int = 0, resamples: int = MIN_RESAMPLES) -> MeanComparison:
-    """Compare per-scene values base (n,) and other (n,) over the scenes where valid (n,) bool is set.
-
-    Each bootstrap draws from a fresh np.random.default_rng(seed), so both intervals use the same resamples.
-    """
-    b, o = _masked(base, other, valid)
-    n = len(b)
-    if n == 0:
-        return MeanComparison(0, None, None, None, None, None, None, "undefined")
-    d = o - b
-    base_mean, diff = float(b.mean()), float(d.mean())
-    relative = diff / base_mean if base_mean != 0 else None
-    if np.ptp(d) == 0:  # every scene moved by the same amount: no sampling spread in the difference
-        diff_ci, diff_method = (diff, diff), "exact"
-    else:
-        diff_ci, diff_method = _bootstrap(_STATISTICS["difference"], b, o, seed, resamples)
-    if relative is None:
-        rel_ci, rel_method = None, "undefined"
-    elif diff == 0 and diff_method == "exact":
-        rel_ci, rel_method = (0.0, 0.0), "exact"
-    else:
-        rel_ci, rel_method = _bootstrap(_STATISTICS["relative"], b, o, seed, resamples)
-    method = diff_method if diff_method == rel_method else f"difference {diff_method}, relative {rel_method}"
-    return MeanComparison(n, base_mean, float(o.mean()), diff, diff_ci, relative, rel_ci, method)
 
 
 def _name(key: tuple) -> str:
@@ -261,11 +128,9 @@ def _column(lines: list[dict], section: str, key: str) -> tuple[np.ndarray, np.n
     return values, valid
 
 
-def compare_dirs(base: Path, other: Path, seed: int = 0, resamples: int = MIN_RESAMPLES) -> Comparison:
-    """OTHER against BASE, paired scene by scene; raises CompareError on bad input."""
+def paired_lines(base: Path, other: Path) -> tuple[list[dict], list[dict], tuple[str, ...]]:
+    """The per-scene lines of two eval directories, paired scene by scene; raises CompareError on bad input."""
     base, other = Path(base), Path(other)
-    if resamples < MIN_RESAMPLES:
-        raise CompareError(f"{resamples} bootstrap resamples are fewer than {MIN_RESAMPLES}, --resamples")
     sides = [load_per_scene(base), load_per_scene(other)]
     for d, recs in zip((base, other), sides):  # metrics.json agrees on the scene count (catches a truncated file)
         try:
@@ -274,7 +139,35 @@ def compare_dirs(base: Path, other: Path, seed: int = 0, resamples: int = MIN_RE
             raise CompareError(f"no metrics.json object (not a sim.closed_loop_eval directory), {d}") from None
         if isinstance(declared, int) and declared != len(recs):
             raise CompareError(f"metrics.json says {declared} scenes but per_scene.jsonl has {len(recs)}, {d}")
-    b_lines, o_lines, paired_by = _pair(base, other, *sides)
+    return _pair(base, other, *sides)
+
+
+def compare_dirs(base: Path, other: Path, seed: int = 0, resamples: int = MIN_RESAMPLES) -> Comparison:
+    """OTHER against BASE, paired scene by scene; raises CompareError on bad input."""
+    b_lines, o_lines, paired_by = paired_lines(base, other)
+    return compare_lines(str(base), str(other), b_lines, o_lines, paired_by, seed, resamples)
+
+
+def compare_pooled(pairs: list[tuple[Path, Path]], seed: int = 0, resamples: int = MIN_RESAMPLES) -> Comparison:
+    """Several (BASE, OTHER) directory pairs pooled into one paired sample: e.g. one SFT against each of its
+    RL seeds, every (scene, RL seed) a pair. The pairs share each base scene, so read the p-values as a
+    summary over seeds, not as independent scenes."""
+    if not pairs:
+        raise CompareError("no directory pairs to pool, compare_pooled")
+    b_all, o_all, paired_by = [], [], ()
+    for base, other in pairs:
+        b, o, paired_by = paired_lines(base, other)
+        b_all += b
+        o_all += o
+    names = lambda i: "+".join(sorted({str(p[i]) for p in pairs}))  # noqa: E731
+    return compare_lines(names(0), names(1), b_all, o_all, paired_by, seed, resamples)
+
+
+def compare_lines(base: str, other: str, b_lines: list[dict], o_lines: list[dict], paired_by: tuple[str, ...],
+                  seed: int = 0, resamples: int = MIN_RESAMPLES) -> Comparison:
+    """OTHER's lines against BASE's, already paired (b_lines[i] and o_lines[i] are one scene)."""
+    if resamples < MIN_RESAMPLES:
+        raise CompareError(f"{resamples} bootstrap resamples are fewer than {MIN_RESAMPLES}, --resamples")
     rates, continuous = {}, {}  # section -> key -> RateComparison / MeanComparison
     plan = [(s, s, RATE_KEYS, CONTINUOUS_KEYS) for s in SECTIONS]
     if all(any(isinstance(x.get(SAMPLES), dict) for x in side) for side in (b_lines, o_lines)):
@@ -293,7 +186,7 @@ def compare_dirs(base: Path, other: Path, seed: int = 0, resamples: int = MIN_RE
                     raise CompareError(f"{e}, {source}.{key}") from None
             else:
                 continuous.setdefault(section, {})[key] = paired_mean(bv, ov, ok, seed, resamples)
-    return Comparison(str(base), str(other), len(b_lines), paired_by, seed, resamples, rates, continuous)
+    return Comparison(base, other, len(b_lines), paired_by, seed, resamples, rates, continuous)
 
 
 def verdict_checks(comparison) -> dict[str, bool]:

@@ -23,3 +23,18 @@ def test_cli_help_documents_every_flag():
     assert out.returncode == 0
     for flag in ("--n", "--scenes", "--run", "--config", "--set"):
         assert flag in out.stdout
+
+
+def test_actor_reward_overrides_are_refused_and_say_the_learner_wins():
+    """An actor scores with the learner's reward config (it comes with the weights): its own --set reward.*
+    would be ignored, so it is refused before any process starts."""
+    out = subprocess.run([sys.executable, "-m", "actors", "--set", "reward.w_o=0.2"], capture_output=True, text=True,
+                         cwd=ROOT, timeout=60)
+    assert out.returncode == 2
+    assert "reward.w_o=0.2" in out.stderr and "learner's reward config wins" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_zero_actors_is_an_error():
+    out = subprocess.run([sys.executable, "-m", "actors", "--n", "0"], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert out.returncode == 2 and out.stderr.startswith("error: --n 0")

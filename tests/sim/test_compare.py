@@ -7,6 +7,7 @@ import pytest
 from scipy import stats
 
 from sim import compare
+from sim.eval import paired
 
 KEYS = ("ade_3s", "ade_5s", "ade_8s", "fde_3s", "fde_5s", "fde_8s", "overlap_rate", "overlap_count", "offroad_rate",
         "route_progress", "kinematic_infeasibility_rate", "parse_failure_rate")
@@ -91,17 +92,17 @@ def test_mcnemar_counts_and_exact_p(tmp_path):
     assert r.relative_change == pytest.approx(30 / 50 - 1)
     lo, hi = r.relative_ci
     assert lo < r.relative_change < hi < 0  # 30 vs 10 discordant: a clear fall
-    assert compare.mcnemar_p(0, 0) == 1.0 and compare.mcnemar_p(7, 3) == compare.mcnemar_p(3, 7)
+    assert paired.mcnemar_p(0, 0) == 1.0 and paired.mcnemar_p(7, 3) == paired.mcnemar_p(3, 7)
 
 
 def test_rate_interval_edges():
-    r = compare.paired_rate(*discordant(100, fixed=30, broken=0))  # other never fails
+    r = paired.paired_rate(*discordant(100, fixed=30, broken=0))  # other never fails
     assert r.relative_change == -1.0 and r.relative_ci[0] == -1.0 and -1.0 < r.relative_ci[1] < 0
-    assert compare.paired_rate(*discordant(100, fixed=3, broken=0)).relative_ci[1] > 0  # too few to tell
-    r = compare.paired_rate(*discordant(100, fixed=0, broken=5))  # base never fails: no relative change
+    assert paired.paired_rate(*discordant(100, fixed=3, broken=0)).relative_ci[1] > 0  # too few to tell
+    r = paired.paired_rate(*discordant(100, fixed=0, broken=5))  # base never fails: no relative change
     assert r.relative_change is None and r.relative_ci is None and r.difference == pytest.approx(0.05)
     with pytest.raises(ValueError, match="0 or 1"):
-        compare.paired_rate([0.5, 1.0], [0.0, 1.0])
+        paired.paired_rate([0.5, 1.0], [0.0, 1.0])
 
 
 @pytest.mark.parametrize("where", ["replaced in base", "extra in other"])
@@ -178,18 +179,18 @@ def test_bootstrap_interval_covers_the_true_mean_difference():
         rng = np.random.default_rng(1000 + trial)
         base = rng.gamma(2.0, 1.0, n) + 1.0  # mean 3
         other = base + true_diff + rng.normal(0.0, 0.5, n) + 0.3 * (rng.exponential(1.0, n) - 1.0)
-        m = compare.paired_mean(base, other, seed=trial, resamples=1000)
+        m = paired.paired_mean(base, other, seed=trial, resamples=1000)
         covered += m.difference_ci[0] <= true_diff <= m.difference_ci[1]
         rel_covered += m.relative_ci[0] <= true_diff / 3.0 <= m.relative_ci[1]
     assert covered >= 90 and rel_covered >= 90
 
 
 def test_paired_mean_constant_shift_and_seed():
-    m = compare.paired_mean(np.arange(1.0, 11.0), np.arange(1.0, 11.0) + 0.5)
+    m = paired.paired_mean(np.arange(1.0, 11.0), np.arange(1.0, 11.0) + 0.5)
     assert m.difference == pytest.approx(0.5) and m.difference_ci == (0.5, 0.5) and m.interval_method.startswith("diff")
     x = np.random.default_rng(0).normal(size=(2, 40))
-    assert compare.paired_mean(x[0], x[1], seed=3) == compare.paired_mean(x[0], x[1], seed=3)
-    assert compare.paired_mean([], []).n == 0
+    assert paired.paired_mean(x[0], x[1], seed=3) == paired.paired_mean(x[0], x[1], seed=3)
+    assert paired.paired_mean([], []).n == 0
 
 
 def test_cli_writes_json_and_markdown_and_prints_the_table(tmp_path, capsys):
@@ -251,4 +252,22 @@ def test_verdict_not_shown(tmp_path, case):
 
 def test_verdict_thresholds_are_named():
     assert compare.VERDICT_MAX_P == 0.05 and compare.VERDICT_MAX_ADE_RELATIVE == pytest.approx(0.10)
-    assert math.isclose(compare.CONFIDENCE, 0.95)
+    assert math.isclose(paired.CONFIDENCE, 0.95)
+
+
+def test_pooled_comparison_stacks_the_pairs_of_every_seed(tmp_path):
+    """compare_pooled over (SFT, RL seed s) pairs counts every (scene, seed) pair: the discordant counts add up."""
+    n = 200
+    base = write_eval(tmp_path / "sft", lines_from([1 if i < 40 else 0 for i in range(n)]))
+    seeds = []
+    for s, fixed in enumerate((10, 14, 6)):  # each RL seed fixes `fixed` of the 40 base overlaps, breaks 2
+        ov = [0 if i < fixed else 1 if i < 40 else (1 if i in (100 + s, 150 + s) else 0) for i in range(n)]
+        seeds.append(write_eval(tmp_path / f"rl{s}", lines_from(ov)))
+    pooled = compare.compare_pooled([(base, d) for d in seeds])
+    r = pooled.rates["open_loop"]["overlap_rate"]
+    assert pooled.num_scenes == 3 * n and (r.fixed, r.broken) == (30, 6)
+    assert r.mcnemar_p == pytest.approx(stats.binomtest(6, 36).pvalue)
+    single = [compare.compare_dirs(base, d).rates["open_loop"]["overlap_rate"] for d in seeds]
+    assert sum(x.fixed for x in single) == r.fixed
+    with pytest.raises(compare.CompareError):
+        compare.compare_pooled([])
