@@ -6,6 +6,9 @@ import json
 import math
 from pathlib import Path
 
+from experiments.claims import comparison_line, sampled_line
+from sim.compare import VERDICT_MAX_ADE_RELATIVE, VERDICT_MAX_P, compare_dirs, write_outputs
+
 PLANNING_COLUMNS = (("ade_8s", "ADE@8s [m]"), ("overlap_rate", "Overlap Rate"), ("overlap_count", "Overlap Count"),
                     ("offroad_rate", "Off-Road Rate"), ("route_progress", "Route Progress"))
 IMITATION_COLUMNS = (("ade_3s", "ADE@3s"), ("ade_5s", "ADE@5s"), ("ade_8s", "ADE@8s"), ("fde_3s", "FDE@3s"),
@@ -48,20 +51,6 @@ def table(rows: dict[str, dict], loop: str, columns=PLANNING_COLUMNS) -> str:
     for name, m in rows.items():
         lines.append(f"| {name} | " + " | ".join(fmt(m[loop].get(k)) for k, _ in columns) + " |")
     return "\n".join(lines)
-
-
-def change_line(rows: dict[str, dict], a: str, b: str, loop: str) -> str:
-    """'RLFT vs SFT: overlap rate -x%, ...' for one loop."""
-    parts = []
-    for key, label in PLANNING_COLUMNS:
-        va, vb = rows[a][loop].get(key), rows[b][loop].get(key)
-        if va is None or vb is None:
-            continue
-        if vb == 0:
-            parts.append(f"{label} {va:.3f} vs {vb:.3f}")
-        else:
-            parts.append(f"{label} {100 * (va - vb) / abs(vb):+.1f}%")
-    return f"{a} vs {b} ({loop.replace('_', ' ')}): " + ", ".join(parts)
 
 
 def planning_plot(rows: dict[str, dict], path: Path) -> None:
@@ -111,28 +100,67 @@ def divergence_plot(rows: dict[str, dict], path: Path) -> None:
     plt.close(fig)
 
 
+DEMO_LABELS = {"constant_velocity": "constant velocity", "sft": "SFT", "rlft": "RLFT",
+               "control": "RLFT, shuffled reward (control)"}
+# (what, base, other): each judged paired on the same scenes; the control is the fairer null (DESIGN.md, Claims)
+DEMO_CLAIMS = (("RLFT vs SFT", "sft", "rlft"), ("RLFT vs the shuffled-reward control", "control", "rlft"),
+               ("the control vs SFT", "sft", "control"))
+
+
+def demo_dirs(demo_dir: Path, loop: str) -> dict[str, Path]:
+    """{policy: eval dir} of one loop ("open" | "closed") that has a metrics.json, in DEMO_LABELS order."""
+    return {k: demo_dir / "eval" / loop / k for k in DEMO_LABELS
+            if (demo_dir / "eval" / loop / k / "metrics.json").exists()}
+
+
+def claim_section(demo_dir: Path) -> list[str]:
+    """The paired comparisons of DEMO_CLAIMS, open loop (with the verdict) and closed loop; each also written as
+    compare.json / compare.md under eval/<loop>/<other>/vs_<base>/, the numbers `python -m sim.compare` prints."""
+    lines = []
+    for what, base, other in DEMO_CLAIMS:
+        for loop, section in (("open", "open_loop"), ("closed", "closed_loop")):
+            dirs = demo_dirs(demo_dir, loop)
+            if base not in dirs or other not in dirs:
+                continue
+            c = compare_dirs(dirs[base], dirs[other])
+            write_outputs(c, dirs[other] / f"vs_{base}")
+            lines.append(comparison_line(what, c, section))
+            if loop == "open" and (s := sampled_line(what, c)):
+                lines.append(s)
+    return lines
+
+
 def demo_report(demo_dir: Path, elapsed_s: float | None) -> Path:
-    """runs/demo/report.md from runs/demo/eval/{constant_velocity,sft,rlft}/metrics.json."""
-    labels = {"constant_velocity": "constant velocity", "sft": "SFT", "rlft": "RLFT"}
-    rows = {labels[k]: load_metrics(demo_dir / "eval" / k) for k in labels if (demo_dir / "eval" / k).exists()}
-    planning_plot(rows, demo_dir / "planning.png")
-    divergence_plot(rows, demo_dir / "compounding.png")
-    n = next(iter(rows.values()))["num_scenes"] if rows else 0
-    how = f", {decoding(rows['SFT'])}" if "SFT" in rows else ""
-    every = f" Closed loop re-plans every {replan_period(rows['SFT'])}." if "SFT" in rows else ""
-    out = [f"# MAGNIFIED demo report", "",
-           f"Embedded default: synthetic WOMD-format scenes, built-in vision-language planner{how}, {n} eval scenes."
-           + every, ""]
+    """runs/demo/report.md from runs/demo/eval/{open,closed}/<policy>/ (metrics.json, per_scene.jsonl)."""
+    loops = {loop: {DEMO_LABELS[k]: load_metrics(d) for k, d in demo_dirs(demo_dir, loop).items()}
+             for loop in ("open", "closed")}
+    opened, closed = loops["open"], loops["closed"]
+    n_open = next(iter(opened.values()))["num_scenes"] if opened else 0
+    n_closed = next(iter(closed.values()))["num_scenes"] if closed else 0
+    how = f", {decoding(opened['SFT'])}" if "SFT" in opened else ""
+    every = f" re-planning every {replan_period(closed['SFT'])}" if "SFT" in closed else ""
+    out = ["# MAGNIFIED demo report", "",
+           f"Embedded default: synthetic WOMD-format scenes, built-in vision-language planner{how}; "
+           f"{n_open:,} eval scenes open loop, {n_closed:,} closed loop{every}. Every comparison is paired on the same "
+           "scenes (`python -m sim.compare`): rates with exact McNemar p-values and delta-method intervals, ADE@8s "
+           "with a paired bootstrap interval.", ""]
     if elapsed_s is not None:
         out += [f"Total time: {elapsed_s / 60:.1f} min (`bash scripts/demo.sh`, 2 CPU cores).", ""]
-    for loop in ("open_loop", "closed_loop"):
-        out += [f"## Planning, {loop.replace('_', ' ')}", "", table(rows, loop), ""]
-    if "SFT" in rows and "RLFT" in rows:
-        out += ["## RLFT against SFT", ""]
-        out += [f"- {change_line(rows, 'RLFT', 'SFT', loop)}" for loop in ("open_loop", "closed_loop")]
-        out += [""]
-    out += ["## Imitation, open loop", "", table(rows, "open_loop", IMITATION_COLUMNS), "",
-            "![planning metrics](planning.png)", "", "![compounding error](compounding.png)", ""]
+    out += ["## Planning, open loop", "", table(opened, "open_loop"), ""]
+    if closed:
+        out += ["## Planning, closed loop", "", table(closed, "closed_loop"), ""]
+    claims = claim_section(demo_dir)
+    if claims:
+        out += ["## RLFT against SFT and against the control", "",
+                f"The claim holds when overlap and off-road rates both fall with McNemar p < {VERDICT_MAX_P} (open "
+                f"loop, median plan) and ADE@8s's interval ends at or below {100 * VERDICT_MAX_ADE_RELATIVE:+.0f} %; "
+                "otherwise it is not shown.", ""] + claims + [""]
+    out += ["## Imitation, open loop", "", table(opened, "open_loop", IMITATION_COLUMNS), ""]
+    if opened:
+        planning_plot({**opened, **{k: {**v, "closed_loop": closed.get(k, v)["closed_loop"]} for k, v in opened.items()}},
+                      demo_dir / "planning.png")
+        divergence_plot(closed or opened, demo_dir / "compounding.png")
+        out += ["![planning metrics](planning.png)", "", "![compounding error](compounding.png)", ""]
     path = demo_dir / "report.md"
     path.write_text("\n".join(out))
     return path

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from magnified.rl.batch import rollouts_to_batch
+from magnified.rl.batch import rollouts_to_batch, shuffle_rewards
 from magnified.rl.update import RLFTLearner, frozen_copy, reset_value_head
 from magnified.io.archive import ArchiveWriter
 from magnified.io.checkpoint import checkpoint_dir, latest_checkpoint, load_optimizer_state, read_state, save_checkpoint
@@ -109,6 +109,7 @@ class RLFTWorker:
         self.rollouts_seen = 0
         self.actors_seen: Counter[str] = Counter()
         self.progress_path = out / PROGRESS_FILE
+        self.shuffle_rng = np.random.default_rng([self.cfg.rl.seed, 0x5EED])  # the shuffled-reward control's permutations
 
     @property
     def step(self) -> int:
@@ -149,7 +150,8 @@ class RLFTWorker:
             self.rollouts_seen += len(rollouts)
             self.actors_seen.update(r.actor_id for r in rollouts)
             lags = [self.version - r.policy_version for r in rollouts]
-            stats = self.learner.step(rollouts_to_batch(rollouts, self.tokenizer.pad_id))
+            trained = shuffle_rewards(rollouts, self.shuffle_rng) if self.cfg.reward.shuffle else rollouts
+            stats = self.learner.step(rollouts_to_batch(trained, self.tokenizer.pad_id))
             synced = self.step % self.cfg.rl.sync_every == 0
             if synced:
                 self.version += 1

@@ -31,7 +31,7 @@ class DataConfig:
     train_dir: str = _f("data/synthetic/train", "where make_scenes writes the train split")
     eval_dir: str = _f("data/synthetic/eval", "where make_scenes writes the eval split")
     num_train_scenes: int = _f(2000, "scenes make_scenes writes to the train split")
-    num_eval_scenes: int = _f(500, "scenes make_scenes writes to the eval split")
+    num_eval_scenes: int = _f(2000, "scenes make_scenes writes to the eval split")
     scenes_per_shard: int = _f(250, "scenes per TFRecord shard")
     seed: int = _f(0, "generator seed (the eval split uses seed + 1_000_003)")
     highway_env: str = _f("highway-v0", "highway-env id when source = highway")
@@ -128,6 +128,8 @@ class RewardConfig:
     progress: float = _f(0.0, "weight of the route-progress term (off by default)")
     infeasibility: float = _f(0.0, "weight of the kinematic-infeasibility term (off by default)")
     scale: float = _f(1.0, "multiplies every reward and penalty; 0 is the no-reward control (the same update, no signal)")
+    shuffle: bool = _f(False, "the shuffled-reward control: the learner permutes each batch's per-plan token rewards "
+                              "across its plans (same scale and baseline, no link between a plan and its reward)")
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.w_o <= 1.0:
@@ -201,6 +203,7 @@ class EvalConfig:
     batch_size: int = _f(64, "scenes planned per policy call")
     workers: int = _f(1, "simulation worker processes")
     seed: int = _f(0, "evaluation seed")
+    samples: int = _f(0, "also score this many plans per scene sampled at rl.temperature, open loop (0 = none)")
     greedy: bool = _f(True, "decode greedily (false: sample at rl.temperature)")
     median: bool = _f(True, "greedy decoding picks each number at the weighted median of its values, not at its mode (built-in backend, with the grammar)")
 

@@ -16,6 +16,9 @@ import sys
 import time
 from pathlib import Path
 
+import torch
+from tqdm import tqdm
+
 from magnified.config import Config, ConfigError, add_config_args, config_from_args, to_dict
 from sim.eval.closed_loop import EvalSettings, Timing, evaluate_batch
 from sim.eval.results import SceneResult, summarize
@@ -26,6 +29,7 @@ from sim.eval.highway_live import evaluate_highway
 from sim.eval import outputs as eval_report, video as vid
 from sim.eval.outputs import table
 from sim.eval.results import Summary
+from sim.eval.samples import aggregate_samples, sampling_planner, with_samples
 
 DEFAULT_RUN = "runs/rlft"  # the newest RLFT checkpoint is evaluated when --policy is not given
 LIVE_HIGHWAY = "highway:"  # --scenes highway:ENV_ID runs live highway-env episodes (sim.eval.highway_live)
@@ -45,6 +49,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--video", type=int, default=0, metavar="N", help="write MP4 and MCAP of the first N scenes")
     p.add_argument("--workers", type=int, default=None, help="simulation worker processes (eval.workers)")
     p.add_argument("--seed", type=int, default=None, help="evaluation seed (eval.seed)")
+    p.add_argument("--samples", type=int, default=None, metavar="K",
+                   help="also score K plans per scene sampled at rl.temperature, open loop, and write their per-scene "
+                        "means (eval.samples; checkpoint policies only)")
     add_config_args(p)
     return p.parse_args(argv)
 
@@ -53,12 +60,11 @@ def resolve_config(args: argparse.Namespace) -> Config:
     """The config with the command-line flags folded into its eval section (so metrics.json records them)."""
     cfg = config_from_args(args)
     flags = {"replan_every": args.replan_every, "agents": args.agents, "dynamics": args.dynamics,
-             "num_scenes": args.num_scenes, "workers": args.workers, "seed": args.seed}
+             "num_scenes": args.num_scenes, "workers": args.workers, "seed": args.seed, "samples": args.samples}
     return dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, **{k: v for k, v in flags.items() if v is not None}))
 
 
 def default_policy() -> str:
-
     ckpt = latest_checkpoint(DEFAULT_RUN)
     if ckpt is None:
         raise SystemExit(
@@ -76,27 +82,34 @@ _WORKER: dict = {}
 
 
 def _worker_init(policy: str, cfg: Config, scenes_spec: str) -> None:
-    import torch
-
-
     torch.set_num_threads(1)
-    _WORKER.update(planner=make_planner(policy, cfg), dataset=SceneDataset(scenes_spec, skip_bad=cfg.data.skip_bad_records),
-                   settings=EvalSettings.from_config(cfg))
+    planner = make_planner(policy, cfg)
+    _WORKER.update(planner=planner, dataset=SceneDataset(scenes_spec, skip_bad=cfg.data.skip_bad_records),
+                   settings=EvalSettings.from_config(cfg), samples=cfg.eval.samples,
+                   sampler=sampling_planner(planner) if cfg.eval.samples > 0 else None)
+
+
+def _evaluate(scenes: list, planner, sampler, samples: int, settings: EvalSettings, first: int,
+              keep: int) -> tuple[list[SceneResult], Timing]:
+    """One batch: the re-plan loop, then (with samples > 0) each scene's sampled-plan means."""
+    results, timing = evaluate_batch(scenes, planner, settings, first, keep)
+    if samples > 0:
+        results = with_samples(results, scenes, sampler, samples, settings, timing)
+    return results, timing
 
 
 def _worker_batch(job: tuple[int, list[int], int]) -> tuple[list[SceneResult], Timing]:
     first, indices, keep = job
-    scenes = [_WORKER["dataset"][i] for i in indices]
-    return evaluate_batch(scenes, _WORKER["planner"], _WORKER["settings"], first, keep)
+    w = _WORKER
+    return _evaluate([w["dataset"][i] for i in indices], w["planner"], w["sampler"], w["samples"], w["settings"],
+                     first, keep)
 
 
 def run(policy: str, scenes_spec: str, cfg: Config, video: int = 0, progress: bool = True) -> tuple[list[SceneResult], Timing]:
     """Evaluate `policy` on the scenes; returns per-scene results in scene order and the time split."""
-    from tqdm import tqdm
-
-
     if scenes_spec.startswith(LIVE_HIGHWAY):
-
+        if cfg.eval.samples > 0:
+            raise NotImplementedError("--samples scores log scenes; live highway-env episodes have no fixed log to sample on")
         n = cfg.eval.num_scenes if cfg.eval.num_scenes > 0 else cfg.data.num_eval_scenes
         env_id = scenes_spec[len(LIVE_HIGHWAY):] or cfg.data.highway_env
         return evaluate_highway(env_id, n, make_planner(policy, cfg), EvalSettings.from_config(cfg))
@@ -111,9 +124,10 @@ def run(policy: str, scenes_spec: str, cfg: Config, video: int = 0, progress: bo
     bar = tqdm(total=n, desc="closed-loop eval", unit="scene", disable=not progress, file=sys.stderr)
     if cfg.eval.workers <= 1:
         planner = make_planner(policy, cfg)
+        sampler = sampling_planner(planner) if cfg.eval.samples > 0 else None
         settings = EvalSettings.from_config(cfg)
         for first, idx, keep in jobs:
-            res, t = evaluate_batch([dataset[i] for i in idx], planner, settings, first, keep)
+            res, t = _evaluate([dataset[i] for i in idx], planner, sampler, cfg.eval.samples, settings, first, keep)
             results += res
             timing.add(t)
             bar.update(len(idx))
@@ -137,6 +151,9 @@ def write_outputs(out: Path, results: list[SceneResult], timing: Timing, cfg: Co
     config = {"policy": policy, "scenes": scenes_spec, "horizon_steps": EvalSettings.from_config(cfg).horizon_steps,
               **to_dict(cfg)}
     metrics = eval_report.metrics_json(summary, config, len(results))
+    sampled = aggregate_samples(results)
+    if sampled is not None:
+        metrics["samples"] = sampled
     eval_report.write_json(out / "metrics.json", metrics)
     eval_report.write_per_scene(out / "per_scene.jsonl", results)
     eval_report.write_json(out / "timing.json", dataclasses.asdict(timing))

@@ -1,6 +1,7 @@
 """The RLFT batch: rollouts stacked into right-padded tensors, and the RL learning-rate schedule."""
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -63,3 +64,20 @@ def rl_lr(step: int, cfg: Config) -> float:
     """Linear warm-up over the first warmup_frac of the steps, then constant (DESIGN.md)."""
     warm = max(1, int(round(cfg.rl.warmup_frac * cfg.rl.steps)))
     return cfg.rl.lr_peak * min(1.0, (step + 1) / warm)
+
+
+def shuffle_rewards(rollouts: list[RolloutData], rng: np.random.Generator) -> list[RolloutData]:
+    """The shuffled-reward control (reward.shuffle): plan i trains on plan perm[i]'s token rewards, re-cut to its
+    own length. A longer source's tail is summed onto the last token, so every plan's total reward is kept and
+    the batch's rewards keep their scale; only the link between a plan and its reward is broken."""
+    perm = rng.permutation(len(rollouts))
+    out = []
+    for r, j in zip(rollouts, perm):
+        src, n = rollouts[j].token_rewards, len(r.output_ids)
+        rewards = np.zeros(n, np.float32)  # (L_i,)
+        m = min(n, len(src))
+        rewards[:m] = src[:m]
+        if len(src) > n and n > 0:
+            rewards[-1] += src[n:].sum()
+        out.append(dataclasses.replace(r, token_rewards=rewards))
+    return out

@@ -25,6 +25,7 @@ class SceneResult:
     final_state              SimState at the end (kept for videos), or None
     plans                    ((step, (M, 2) world-frame plan at sim_hz), ...) executed from each step, or ()
     time_index               the scene's current time index in its log (with scenario_id, the scene's key)
+    samples                  {"k": K, key: mean over K sampled plans} (sim.eval.samples), or None
     """
 
     index: int
@@ -41,6 +42,7 @@ class SceneResult:
     final_state: simulator.SimState | None = None
     plans: tuple = ()
     time_index: int | None = None
+    samples: dict | None = None
 
     def to_json(self) -> dict:
         hits, off = np.flatnonzero(self.overlap_by_step), np.flatnonzero(self.offroad_by_step)
@@ -50,7 +52,8 @@ class SceneResult:
                 "first_overlap_step": int(hits[0]) + 1 if len(hits) else None,
                 "first_offroad_step": int(off[0]) + 1 if len(off) else None,
                 "open_loop_error": _list(self.open_loop_error, self.open_loop_error_valid),
-                "log_divergence": _list(self.log_divergence, self.log_divergence_valid)}
+                "log_divergence": _list(self.log_divergence, self.log_divergence_valid),
+                **({"samples": self.samples} if self.samples is not None else {})}
 
 
 def _list(v: np.ndarray, ok: np.ndarray) -> list:

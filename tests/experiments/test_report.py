@@ -1,7 +1,14 @@
 """The demo report: its header (decoding, re-plan period, time), tables, RLFT-vs-SFT lines and plots."""
 from __future__ import annotations
 
-from experiments.report import decoding, replan_period
+import json
+
+import numpy as np
+import pytest
+
+from experiments.report import decoding, demo_report, replan_period
+from sim import compare
+from tests.fixtures import EVAL_KEYS, eval_lines, write_eval
 
 
 def test_decoding_reads_the_evaluation_config():
@@ -16,30 +23,51 @@ def test_replan_period_reads_the_evaluation_config():
     assert replan_period({"config": {"eval": {"replan_every": 80}, "trajectory": {"sim_hz": 20.0}}}) == "4 s"
 
 
-def _metrics(ade, overlap, offroad, closed_overlap):
-    loop = {"ade_3s": ade / 3, "ade_5s": ade / 2, "ade_8s": ade, "fde_3s": ade, "fde_5s": ade, "fde_8s": 2 * ade,
-            "overlap_rate": overlap, "overlap_count": 2 * overlap, "offroad_rate": offroad, "route_progress": 0.95,
-            "parse_failure_rate": 0.0}
-    return {"config": {"eval": {"greedy": True, "median": True, "replan_every": 10}, "trajectory": {"sim_hz": 10.0}},
-            "num_scenes": 500, "open_loop": loop, "closed_loop": {**loop, "overlap_rate": closed_overlap},
-            "compounding": {"log_divergence_by_time": [0.1, 0.4, None], "open_loop_error_by_time": [0.1, 0.3, 0.5]}}
+def _eval(directory, overlap, offroad, ade, replan_every):
+    """An eval directory with real per-scene lines and the metrics.json closed_loop_eval would aggregate."""
+    lines = eval_lines(overlap, offroad, ade)
+    write_eval(directory, lines)
+    recs = [x["open_loop"] for x in lines]
+    loop = {k: float(np.mean([r[k] for r in recs])) for k in EVAL_KEYS}
+    m = {"config": {"eval": {"greedy": True, "median": True, "replan_every": replan_every}, "trajectory": {"sim_hz": 10.0}},
+         "num_scenes": len(lines), "open_loop": loop, "closed_loop": loop,
+         "compounding": {"log_divergence_by_time": [0.1, 0.4, None], "open_loop_error_by_time": [0.1, 0.3, 0.5]}}
+    (directory / "metrics.json").write_text(json.dumps(m))
 
 
-def test_demo_report_renders_tables_changes_and_plots(tmp_path):
-    import json
-
-    from experiments.report import demo_report
-
-    for name, m in {"constant_velocity": _metrics(9.0, 0.47, 0.18, 0.47), "sft": _metrics(2.0, 0.12, 0.10, 0.30),
-                    "rlft": _metrics(2.1, 0.09, 0.08, 0.30)}.items():
-        (tmp_path / "eval" / name).mkdir(parents=True)
-        (tmp_path / "eval" / name / "metrics.json").write_text(json.dumps(m))
+def test_demo_report_judges_rlft_against_sft_and_the_control(tmp_path):
+    """The report's claim lines carry the paired intervals and p-values sim.compare computes, and the verdict."""
+    n = 400
+    base = np.zeros(n)
+    base[:60] = 1  # SFT fails 60 scenes
+    rlft = base.copy()
+    rlft[:40] = 0  # RLFT fixes 40 of them and breaks 5 new ones
+    rlft[100:105] = 1
+    control = base.copy()
+    control[:6], control[200:204] = 0, 1
+    ade = np.linspace(2.0, 3.0, n)
+    policies = {"constant_velocity": (np.ones(n), np.ones(n), 4 * ade), "sft": (base, base, ade),
+                "rlft": (rlft, rlft, ade * 1.01), "control": (control, control, ade)}
+    for name, (ov, off, a) in policies.items():
+        _eval(tmp_path / "eval" / "open" / name, ov, off, a, 80)
+        if name != "control":
+            _eval(tmp_path / "eval" / "closed" / name, ov, off, a, 10)
     text = demo_report(tmp_path, elapsed_s=1032.0).read_text()
-    assert "median decoding, 500 eval scenes. Closed loop re-plans every 1 s." in text
-    assert "Total time: 17.2 min" in text
-    assert "## Planning, open loop" in text and "## Planning, closed loop" in text
-    assert "| RLFT | 2.100 | 0.090 | 0.180 | 0.080 | 0.950 |" in text
-    assert "RLFT vs SFT (open loop): ADE@8s [m] +5.0%, Overlap Rate -25.0%" in text
-    assert "RLFT vs SFT (closed loop): ADE@8s [m] +5.0%, Overlap Rate +0.0%" in text
-    assert "| constant velocity | 3.000 | 4.500 | 9.000 |" in text  # imitation table
+    assert "median decoding; 400 eval scenes open loop, 400 closed loop re-planning every 1 s" in text
+    assert "Total time: 17.2 min" in text and "## Planning, open loop" in text and "## Planning, closed loop" in text
+    expected = compare.compare_dirs(tmp_path / "eval" / "open" / "sft", tmp_path / "eval" / "open" / "rlft")
+    r = expected.rates["open_loop"]["overlap_rate"]
+    assert (r.fixed, r.broken) == (40, 5)
+    line = next(x for x in text.splitlines() if x.startswith("- RLFT vs SFT, open loop"))
+    assert f"overlap rate 0.150 → 0.062 ({100 * r.relative_change:+.1f} %" in line
+    assert f"40 fixed, 5 newly failing; McNemar p = {r.mcnemar_p:.2g}" in line and "→ **holds**" in line
+    control_line = next(x for x in text.splitlines() if x.startswith("- RLFT vs the shuffled-reward control, open"))
+    assert "→ **holds**" in control_line
+    sham = next(x for x in text.splitlines() if x.startswith("- the control vs SFT, open loop"))
+    assert "**not shown**" in sham and "does not fall with p < 0.05" in sham
+    assert any(x.startswith("- RLFT vs SFT, closed loop") for x in text.splitlines())
+    # what the report says is what `python -m sim.compare` writes and prints
+    saved = json.loads((tmp_path / "eval" / "open" / "rlft" / "vs_sft" / "compare.json").read_text())
+    assert saved["rates"]["open_loop"]["overlap_rate"]["mcnemar_p"] == pytest.approx(r.mcnemar_p)
+    assert saved["verdict"] == "holds"
     assert (tmp_path / "planning.png").stat().st_size > 0 and (tmp_path / "compounding.png").stat().st_size > 0

@@ -1,9 +1,11 @@
 """The RLFT learner math on a tiny policy: batching, a step that learns, the frozen reference."""
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
 
-from magnified.rl.batch import rl_lr, rollouts_to_batch
+from magnified.rl.batch import rl_lr, rollouts_to_batch, shuffle_rewards
 from magnified.rl.update import RLFTLearner, frozen_copy, reset_value_head
 from magnified.config import load_config
 from magnified.policy.registry import build_policy
@@ -69,3 +71,18 @@ def test_lr_warmup_then_constant():
     assert rl_lr(0, cfg) == pytest.approx(1e-3 / 20)
     assert rl_lr(19, cfg) == pytest.approx(1e-3)
     assert rl_lr(80, cfg) == pytest.approx(1e-3)
+
+
+def test_shuffled_rewards_keep_each_total_and_break_the_link():
+    """reward.shuffle's permutation: the batch's multiset of plan totals is kept, plans keep their own lengths,
+    and with distinct rewards some plan trains on another plan's reward."""
+    rng = np.random.default_rng(0)
+    rollouts = [make_rollout(rng, 40, length, reward_on_first=False) for length in (6, 9, 7, 12, 8, 10)]
+    rollouts = [dataclasses.replace(r, token_rewards=np.arange(len(r.output_ids), dtype=np.float32) * -(i + 1))
+                for i, r in enumerate(rollouts)]
+    out = shuffle_rewards(rollouts, np.random.default_rng(3))
+    assert [len(r.token_rewards) for r in out] == [len(r.output_ids) for r in rollouts]
+    totals = sorted(float(r.token_rewards.sum()) for r in rollouts)
+    assert sorted(float(r.token_rewards.sum()) for r in out) == pytest.approx(totals)
+    assert any(not np.isclose(a.token_rewards.sum(), b.token_rewards.sum()) for a, b in zip(rollouts, out))
+    assert all(np.array_equal(a.output_ids, b.output_ids) for a, b in zip(rollouts, out))  # only rewards move

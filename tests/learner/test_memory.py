@@ -29,7 +29,8 @@ ACTOR = r"""
 import dataclasses, sys, time
 from magnified.config import load_config
 from magnified.io.rollout import encode_rollouts, example_rollout
-from magnified.transport.endpoints import ActorEndpoint, open_session
+from magnified.transport.endpoints import ActorEndpoint
+from magnified.transport.session import open_session
 port, actor_id, count = sys.argv[1], sys.argv[2], int(sys.argv[3])
 ep = [f"tcp/127.0.0.1:{port}"]
 cfg = dataclasses.replace(load_config(sys.argv[4]).transport, listen=ep, connect=ep)

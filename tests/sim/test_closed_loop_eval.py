@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from sim import closed_loop_eval
 from sim.scenes.womd import write_scenes
@@ -109,3 +110,31 @@ def test_checkpoint_policy_evaluates_end_to_end(scenes_dir, tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert m["num_scenes"] == 2 and set(m["closed_loop"]) == M_KEYS
     assert 0.0 <= m["closed_loop"]["parse_failure_rate"] <= 1.0  # an untrained model: whatever it writes is scored
+
+
+def test_samples_score_sampled_plans_and_compare_reads_them(scenes_dir, tmp_path):
+    """--samples K writes each scene's means over K sampled plans; sim.compare pairs them; a baseline refuses."""
+    from magnified.config import load_config
+    from magnified.inputs.tokenizer import build_tokenizer
+    from magnified.io.checkpoint import checkpoint_dir, save_checkpoint
+    from magnified.policy.registry import build_policy
+    from sim import compare
+
+    tiny = str(ROOT / "configs" / "tiny.toml")
+    cfg = load_config(tiny)
+    tok = build_tokenizer(cfg.tokenizer)
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(checkpoint_dir(tmp_path / "run", 1), build_policy(cfg, tok, device="cpu"), tok, cfg, {"step": 1})
+    args = ["--policy", str(ckpt), "--scenes", str(scenes_dir), "--replan-every", "80", "--num-scenes", "3",
+            "--config", tiny, "--samples", "3"]
+    for name, seed in (("a", "0"), ("b", "1")):
+        assert closed_loop_eval.main(args + ["--out", str(tmp_path / name), "--seed", seed]) == 0
+    lines = [json.loads(x) for x in (tmp_path / "a" / "per_scene.jsonl").read_text().splitlines()]
+    assert len(lines) == 3 and all(x["samples"]["k"] == 3 and x["time_index"] == 10 for x in lines)
+    assert all(0.0 <= x["samples"]["overlap_rate"] <= 1.0 for x in lines)
+    m = json.loads((tmp_path / "a" / "metrics.json").read_text())
+    assert m["samples"]["k"] == 3 and m["samples"]["num_scenes"] == 3
+    c = compare.compare_dirs(tmp_path / "a", tmp_path / "b")
+    assert "samples_open_loop" in c.continuous and c.continuous["samples_open_loop"]["overlap_rate"].n == 3
+    assert closed_loop_eval.main(["--policy", "constant_velocity", "--scenes", str(scenes_dir), "--num-scenes", "1",
+                                  "--out", str(tmp_path / "cv"), "--samples", "2"]) == 2

@@ -8,52 +8,7 @@ from scipy import stats
 
 from sim import compare
 from sim.eval import paired
-
-KEYS = ("ade_3s", "ade_5s", "ade_8s", "fde_3s", "fde_5s", "fde_8s", "overlap_rate", "overlap_count", "offroad_rate",
-        "route_progress", "kinematic_infeasibility_rate", "parse_failure_rate")
-
-
-def metric_record(overlap=0, offroad=0, ade=1.0, **values) -> dict:
-    """A metric_record-shaped dict (each key and `<key>_valid`); a value of None is written invalid."""
-    rec = {k: 0.0 for k in KEYS}
-    rec.update({"ade_3s": 0.4 * ade, "ade_5s": 0.7 * ade, "ade_8s": ade, "fde_3s": 0.8 * ade, "fde_5s": 1.4 * ade,
-                "fde_8s": 2.0 * ade, "overlap_rate": float(overlap), "overlap_count": 3.0 * overlap,
-                "offroad_rate": float(offroad), "route_progress": 1.0})
-    rec.update(values)
-    out = {}
-    for k in KEYS:
-        out[k], out[k + "_valid"] = (0.0, False) if rec[k] is None else (float(rec[k]), True)
-    return out
-
-
-def scene_line(i, open_loop, closed_loop=None, time_index=10, scenario_id=None, samples=None) -> dict:
-    line = {"index": i, "scenario_id": scenario_id or f"scene-{i:04d}", "num_replans": 9, "open_loop": open_loop,
-            "closed_loop": closed_loop, "first_overlap_step": None, "first_offroad_step": None}
-    if time_index is not None:
-        line["time_index"] = time_index
-    if samples is not None:
-        line["samples"] = samples
-    return line
-
-
-def write_eval(directory, lines, num_scenes=None):
-    directory.mkdir(parents=True, exist_ok=True)
-    (directory / "metrics.json").write_text(json.dumps({"num_scenes": len(lines) if num_scenes is None else num_scenes,
-                                                        "open_loop": {}, "closed_loop": {}}))
-    (directory / "per_scene.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
-    return directory
-
-
-def lines_from(overlap, offroad=None, ade=None, closed=True, **kw):
-    n = len(overlap)
-    offroad = np.zeros(n) if offroad is None else offroad
-    ade = np.ones(n) if ade is None else ade
-    out = []
-    for i in range(n):
-        rec = metric_record(overlap[i], offroad[i], float(ade[i]))
-        out.append(scene_line(i, rec, metric_record(overlap[i], offroad[i], 2 * float(ade[i])) if closed else None, **kw))
-    return out
-
+from tests.fixtures import eval_lines as lines_from, metric_record, scene_line, write_eval
 
 def discordant(n, fixed, broken, both=0):
     """base / other (n,) 0/1 arrays with the given discordant counts; `both` scenes fail on both sides."""
