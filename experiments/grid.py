@@ -14,6 +14,7 @@ SFT_VARIANTS: dict[str, tuple[str, ...]] = {
 SFT_LABELS = {"sft": "SFT", "blackout": "SFT, blackout images", "no_route": "SFT, without route"}
 DEFAULT_RLFT = "w_o=0.5"
 NO_REWARD = "no_reward"
+SHUFFLED = "shuffled"
 RLFT_VARIANTS: dict[str, tuple[str, ...]] = {
     "w_o=0": ("reward.w_o=0.0",),
     "w_o=0.25": ("reward.w_o=0.25",),
@@ -29,7 +30,11 @@ RLFT_VARIANTS: dict[str, tuple[str, ...]] = {
     # The control: the default cell's 40 updates with every reward 0. What it changes against SFT is what the
     # update does with no signal (the fresh value head's errors, whitened, and the sampling noise).
     NO_REWARD: ("reward.scale=0.0",),
+    # The fairer control: the same rewards, each batch's permuted across its plans (the same scale and baseline,
+    # no link between a plan and its reward). RLFT must beat it, not only SFT.
+    SHUFFLED: ("reward.shuffle=true",),
 }
+CLAIM_CELLS = (DEFAULT_RLFT, NO_REWARD, SHUFFLED)  # run on several RL seeds per SFT seed (--rl-seeds)
 DEFAULT_ALPHA = "0.7"  # configs/default.toml's rl.alpha: the DEFAULT_RLFT cell is the alpha sweep's 0.7
 W_O_SWEEP = ("w_o=0", "w_o=0.25", DEFAULT_RLFT, "w_o=0.75", "w_o=1")
 ALPHA_SWEEP = ("alpha=0", "alpha=0.1", "alpha=0.3", "alpha=0.5", DEFAULT_RLFT)
@@ -60,13 +65,21 @@ def sft_dir(root: Path, variant: str, seed: int) -> Path:
     return root / "sft" / f"{variant}_s{seed}"
 
 
-def rlft_dir(root: Path, variant: str, seed: int) -> Path:
-    return root / "rlft" / f"{variant.replace('=', '')}_s{seed}"
+def rlft_dir(root: Path, variant: str, seed: int, rl_seed: int = 0) -> Path:
+    """RLFT cell `variant` from SFT seed `seed`, RL seed `rl_seed` (0 for the ablations, which run one)."""
+    return root / "rlft" / f"{variant.replace('=', '')}_s{seed}_r{rl_seed}"
 
 
-def eval_dir(root: Path, name: str, seed: int | None, loop: str) -> Path:
+def rl_seed_value(seed: int, rl_seed: int) -> int:
+    """rl.seed and actor.seed of RL seed `rl_seed` on SFT seed `seed`: distinct for every pair."""
+    return 1000 * seed + rl_seed
+
+
+def eval_dir(root: Path, name: str, seed: int | None, loop: str, rl_seed: int | None = None) -> Path:
     tag = name.replace("=", "").replace("/", "_")
-    return root / "eval" / loop / (tag if seed is None else f"{tag}_s{seed}")
+    if seed is not None:
+        tag += f"_s{seed}" + ("" if rl_seed is None else f"_r{rl_seed}")
+    return root / "eval" / loop / tag
 
 
 def final_checkpoint(run: Path) -> Path:

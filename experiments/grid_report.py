@@ -6,9 +6,11 @@ import json
 import math
 from pathlib import Path
 
-from experiments.report import IMITATION_COLUMNS, PLANNING_COLUMNS, decoding, replan_period
+from experiments.claims import RATE_LABELS, comparison_line, sampled_line
 from experiments.grid import (ABLATION_COLUMNS, ALPHA_SWEEP, DEFAULT_ALPHA, DEFAULT_RLFT, LEVEL_SWEEP, NO_REWARD,
-                                 RLFT_VARIANTS, SFT_LABELS, SFT_VARIANTS, W_O_SWEEP, eval_dir)
+                              RLFT_VARIANTS, SFT_LABELS, SFT_VARIANTS, SHUFFLED, W_O_SWEEP, eval_dir)
+from experiments.report import IMITATION_COLUMNS, PLANNING_COLUMNS, decoding, replan_period
+from sim.compare import Comparison, compare_dirs, compare_pooled, verdict, write_outputs
 
 
 def load(path: Path) -> dict | None:
@@ -28,15 +30,24 @@ def stats(values: list[float]) -> tuple[float, float] | None:
     return mean, std
 
 
-def collect(root: Path, seeds: list[int]) -> dict:
-    """{loop: {name: {metric: [value per seed]}}} from every finished evaluation under root/eval."""
+def run_dirs(root: Path, name: str, seeds: list[int], loop: str, rl_seeds: int) -> list[tuple[str | None, Path]]:
+    """(label, eval dir) of every run of `name` that may exist: one per seed, and for RLFT one per (seed, RL seed)."""
+    if name == "constant_velocity":
+        return [(None, eval_dir(root, name, None, loop))]
+    if name.startswith("rlft_"):
+        return [(f"{s}.{r}", eval_dir(root, name, s, loop, r)) for s in seeds for r in range(rl_seeds)]
+    return [(str(s), eval_dir(root, name, s, loop)) for s in seeds]
+
+
+def collect(root: Path, seeds: list[int], rl_seeds: int = 1) -> dict:
+    """{loop: {name: {metric: [value per run]}}} from every finished evaluation under root/eval; a run is a seed
+    (SFT) or a seed.RL-seed pair (RLFT)."""
     out: dict = {"open": {}, "closed": {}}
     names = (["constant_velocity"] + list(SFT_VARIANTS) + [f"rlft_{v}" for v in RLFT_VARIANTS])
     for loop in out:
         key = "open_loop" if loop == "open" else "closed_loop"
         for name in names:
-            dirs = [(None, eval_dir(root, name, None, loop))] if name == "constant_velocity" else \
-                [(s, eval_dir(root, name, s, loop)) for s in seeds]
+            dirs = run_dirs(root, name, seeds, loop, rl_seeds)
             found = [(s, m) for s, m in ((s, load(d)) for s, d in dirs) if m is not None]
             if found:
                 ms = [m for _, m in found]
@@ -56,7 +67,7 @@ def cell(values: list | None) -> str:
 
 
 def md_table(rows: dict[str, dict], labels: dict[str, str], columns) -> str:
-    head = "| | seeds | " + " | ".join(c[1] for c in columns) + " |"
+    head = "| | runs | " + " | ".join(c[1] for c in columns) + " |"
     lines = [head, "|---|---|" + "---|" * len(columns)]
     for name, label in labels.items():
         if name in rows:
@@ -72,58 +83,61 @@ def rlft_label(variant: str) -> str:
         return "RLFT, sequence-level reward"
     if variant == NO_REWARD:
         return "RLFT, no reward (control)"
+    if variant == SHUFFLED:
+        return "RLFT, shuffled reward (control)"
     key, value = variant.split("=")
     return f"RLFT, {'α' if key == 'alpha' else key} = {value}"
 
 
-def relative(rows: dict, a: str, b: str, key: str) -> float | None:
-    sa, sb = stats(rows.get(a, {}).get(key, [])), stats(rows.get(b, {}).get(key, []))
-    if sa is None or sb is None or sb[0] == 0:
-        return None
-    return (sa[0] - sb[0]) / abs(sb[0])
+def pooled(root: Path, base: str, other: str, seeds: list[int], loop: str, rl_seeds: int,
+           base_has_rl_seeds: bool = False) -> tuple[Comparison | None, list[Comparison]]:
+    """`other` against `base`, paired scene by scene and pooled over every finished (seed, RL seed) run, and each
+    run's own comparison (for the spread). The base is the run's SFT, or (a control) the same seed pair."""
+    pairs = []
+    for s in seeds:
+        for r in range(rl_seeds):
+            b = eval_dir(root, base, s, loop, r if base_has_rl_seeds else None)
+            o = eval_dir(root, other, s, loop, r)
+            if (b / "metrics.json").exists() and (o / "metrics.json").exists():
+                pairs.append((b, o))
+    if not pairs:
+        return None, []
+    return compare_pooled(pairs), [compare_dirs(b, o) for b, o in pairs]
 
 
-def claim_verdict(sft: dict, rlft: dict) -> tuple[dict, bool]:
-    """Relative change of RLFT against SFT (means of what is given) and whether the claim holds: lower
-    overlap and off-road rates, ADE@8s within 10 %."""
-    rows = {"sft": sft, "rlft": rlft}
-    r = {k: relative(rows, "rlft", "sft", k) for k in ("overlap_rate", "offroad_rate", "ade_8s")}
-    holds = None not in r.values() and r["overlap_rate"] < 0 and r["offroad_rate"] < 0 and r["ade_8s"] <= 0.10
-    return r, holds
+def spread_line(runs: list[Comparison], section: str) -> str:
+    """Each run's relative change of the two rates, and how many runs the verdict holds in."""
+    parts = []
+    for key, label in RATE_LABELS.items():
+        vals = [c.rates[section][key].relative_change for c in runs if key in c.rates.get(section, {})]
+        vals = [v for v in vals if v is not None]
+        if vals:
+            parts.append(f"{label} {100 * min(vals):+.1f} … {100 * max(vals):+.1f} %")
+    holds = sum(verdict(c) == "holds" for c in runs)
+    return (f"  - spread over the {len(runs)} runs: " + ", ".join(parts)
+            + (f"; the claim holds in {holds} of {len(runs)} runs alone" if section == "open_loop" else ""))
 
 
-def on_seeds(row: dict, seeds: list[int]) -> dict:
-    """A collected row cut down to the given seeds (each must be in row["seed"])."""
-    return {k: [v[row["seed"].index(s)] for s in seeds] if isinstance(v, list) else v for k, v in row.items()}
-
-
-def claim_lines(data: dict, variant: str = DEFAULT_RLFT, loops: tuple[str, ...] = ("open", "closed"),
-                what: str = "the claim") -> list[str]:
-    """The paper's claim for the RLFT cell `variant` (default: w_o = 0.5) against SFT, on the seeds both have:
-    their mean, and each alone. `what` names the verdict ("the claim holds" / "... does NOT hold")."""
+def claim_section(root: Path, seeds: list[int], rl_seeds: int) -> list[str]:
+    """The claim, pooled over runs: RLFT and each control against SFT, and RLFT against each control; written as
+    compare.json / compare.md under root/compare/ as well."""
     lines = []
-    for loop in loops:
-        rows = data[loop]
-        sft, rlft = rows.get("sft"), rows.get(f"rlft_{variant}")
-        if sft is None or rlft is None:
-            continue
-        shared = [s for s in rlft["seed"] if s in sft["seed"]]
-        if not shared:
-            continue
-        r, holds = claim_verdict(on_seeds(sft, shared), on_seeds(rlft, shared))
-        if None in r.values():
-            continue
-        per_seed = []
-        for seed in shared:
-            rs, ok = claim_verdict(on_seeds(sft, [seed]), on_seeds(rlft, [seed]))
-            if None not in rs.values():
-                per_seed.append(f"seed {seed}: {100 * rs['overlap_rate']:+.1f}% / {100 * rs['offroad_rate']:+.1f}% / "
-                                f"{100 * rs['ade_8s']:+.1f}% ({'holds' if ok else 'does not hold'})")
-        over = "mean over seeds" if len(shared) > 1 else f"seed {shared[0]} only (the others are not finished)"
-        lines.append(f"- {loop} loop, {over}: overlap rate {100 * r['overlap_rate']:+.1f}%, off-road rate "
-                     f"{100 * r['offroad_rate']:+.1f}%, ADE@8s {100 * r['ade_8s']:+.1f}% → {what} "
-                     f"{'holds' if holds else 'does NOT hold'}"
-                     + (f"; per seed (overlap / off-road / ADE): {'; '.join(per_seed)}" if len(per_seed) > 1 else ""))
+    cells = [(f"rlft_{DEFAULT_RLFT}", "sft", "RLFT vs SFT", False),
+             (f"rlft_{SHUFFLED}", "sft", "the shuffled-reward control vs SFT", False),
+             (f"rlft_{NO_REWARD}", "sft", "the no-reward control vs SFT", False),
+             (f"rlft_{DEFAULT_RLFT}", f"rlft_{SHUFFLED}", "RLFT vs the shuffled-reward control", True),
+             (f"rlft_{DEFAULT_RLFT}", f"rlft_{NO_REWARD}", "RLFT vs the no-reward control", True)]
+    for other, base, what, paired_seeds in cells:
+        for loop, section in (("open", "open_loop"), ("closed", "closed_loop")):
+            c, runs = pooled(root, base, other, seeds, loop, rl_seeds, paired_seeds)
+            if c is None:
+                continue
+            write_outputs(c, root / "compare" / f"{other}_vs_{base}_{loop}")
+            lines.append(comparison_line(f"{what} (pooled over {len(runs)} runs)", c, section))
+            if loop == "open" and (s := sampled_line(what, c)):
+                lines.append(s)
+            if len(runs) > 1:
+                lines.append(spread_line(runs, section))
     return lines
 
 
@@ -189,16 +203,16 @@ def rlft_mode(root: Path) -> str:
     return " / ".join(sorted(modes))
 
 
-def write_report(root: Path, seeds: list[int]) -> Path:
-    data = collect(root, seeds)
+def write_report(root: Path, seeds: list[int], rl_seeds: int = 1) -> Path:
+    data = collect(root, seeds, rl_seeds)
     opened, closed = data["open"], data["closed"]
     n = next((r["num_scenes"][0] for r in opened.values()), 0)
     times = run_times(root)
     how = sorted({r["decoding"] for name, r in opened.items() if name != "constant_velocity"})
     every = " / ".join(sorted({r["replan"] for r in closed.values()})) or "(not evaluated yet)"
     out = ["# MAGNIFIED: the paper's experiments at the embedded scale", "",
-           f"`python -m experiments.reproduce`, seeds {', '.join(map(str, seeds))}; every number is the mean ± "
-           f"standard deviation over seeds, on {n} eval scenes, {' / '.join(how) or 'no model evaluated yet'}. "
+           f"`python -m experiments.reproduce`, seeds {', '.join(map(str, seeds))} ({rl_seeds} RL seeds each for the "
+           f"claim's cells); a table's number is the mean ± standard deviation over runs, on {n} eval scenes, {' / '.join(how) or 'no model evaluated yet'}. "
            "Open loop executes the t=0 plan; closed loop "
            f"re-plans every {every}."
            + (f" RLFT ran as {mode}." if (mode := rlft_mode(root)) else "")
@@ -208,14 +222,20 @@ def write_report(root: Path, seeds: list[int]) -> Path:
     planning_labels = {"constant_velocity": "constant velocity", "sft": "SFT", f"rlft_{DEFAULT_RLFT}": rlft_label(DEFAULT_RLFT)}
     for loop, rows in (("open", opened), ("closed", closed)):
         out += [f"## Planning ({loop} loop)", "", md_table(rows, planning_labels, PLANNING_COLUMNS), ""]
-    out += ["## The claim: RLFT (w_o = 0.5) against SFT", ""] + (claim_lines(data) or ["- not evaluated yet"]) + [""]
-    if f"rlft_{NO_REWARD}" in opened:
-        labels = {"sft": "SFT", f"rlft_{NO_REWARD}": rlft_label(NO_REWARD), f"rlft_{DEFAULT_RLFT}": rlft_label(DEFAULT_RLFT)}
-        out += ["## Control: the same RLFT with no reward (open loop)", "",
-                "`reward.scale = 0`: the default cell's updates with every reward and penalty 0. What it changes "
-                "against SFT is what the update does without any signal; RLFT's effect is its distance from this row.",
+    claims = claim_section(root, seeds, rl_seeds)
+    out += ["## The claim: RLFT (w_o = 0.5) against SFT and against the controls", "",
+            "Paired on the same scenes and pooled over every finished (seed, RL seed) run, as `python -m sim.compare` "
+            "computes it: rates with exact McNemar p-values and delta-method intervals, means with paired bootstrap "
+            "intervals. The claim holds when overlap and off-road rates both fall with p < 0.05 (open loop) and "
+            "ADE@8s's interval ends at or below +10 %; otherwise it is not shown. The pooled pairs share each scene "
+            "across runs, so read p as a summary over runs.", ""] + (claims or ["- not evaluated yet"]) + [""]
+    controls = {f"rlft_{v}": rlft_label(v) for v in (NO_REWARD, SHUFFLED)}
+    if any(name in opened for name in controls):
+        labels = {"sft": "SFT", **controls, f"rlft_{DEFAULT_RLFT}": rlft_label(DEFAULT_RLFT)}
+        out += ["## Controls (open loop)", "",
+                "`reward.scale = 0`: the default cell's updates with every reward 0; `reward.shuffle`: the same "
+                "rewards, each batch's permuted across its plans. RLFT's effect is its distance from these rows.",
                 "", md_table(opened, labels, ABLATION_COLUMNS), ""]
-        out += claim_lines(data, NO_REWARD, ("open",), "read as RLFT's, the claim") + [""]
     for title, sweep in (("w_o trade-off", W_O_SWEEP), ("KL weight α", ALPHA_SWEEP),
                          ("token- vs sequence-level reward", LEVEL_SWEEP)):
         labels = {"sft": "SFT", **{f"rlft_{v}": rlft_label(v) for v in sweep}}
@@ -224,7 +244,8 @@ def write_report(root: Path, seeds: list[int]) -> Path:
         out += ["![w_o trade-off](wo_tradeoff.png)", ""]
     report = root / "report.md"
     report.write_text("\n".join(out))
-    (root / "results.json").write_text(json.dumps({"seeds": seeds, "metrics": data, "wall_s": times}, indent=1))
+    (root / "results.json").write_text(json.dumps({"seeds": seeds, "rl_seeds": rl_seeds, "metrics": data,
+                                                  "wall_s": times}, indent=1))
     return report
 
 
@@ -269,27 +290,52 @@ def video_frame(videos: Path, out: Path, at: float = 0.6) -> bool:
     return False
 
 
+def sections(lines: list[str], titles: tuple[str, ...]) -> list[str]:
+    """The report sections (from a heading to the next) whose heading text starts with one of `titles`."""
+    out, keep = [], False
+    for line in lines:
+        if line.startswith("#"):
+            keep = any(line.lstrip("#").strip().startswith(t) for t in titles)
+        if keep:
+            out.append(line)
+    return out
+
+
+README_SECTIONS = ("Planning, open loop", "RLFT against SFT")  # the demo's, in the README; the rest in docs/results.md
+
+
 def update_readme(readme: Path, reproduce_root: Path, demo_root: Path, docs: Path) -> None:
-    """Rewrite the README's generated results block from runs/reproduce/report.md and runs/demo/report.md."""
+    """Write docs/results.md (the demo's and the grid's full reports) and the README's short results block
+    (the demo's open-loop table and its paired comparisons), both from runs/demo/report.md and
+    runs/reproduce/report.md."""
     docs.mkdir(parents=True, exist_ok=True)
+    results = docs.parent / "results.md"
     link = docs.relative_to(readme.parent).as_posix() if docs.is_relative_to(readme.parent) else str(docs)
+    full = ["# Results", "", "Generated by `python -m experiments.reproduce --update-readme README.md` from "
+            f"`{demo_root}/report.md` (`bash scripts/demo.sh`) and `{reproduce_root}/report.md` "
+            "(`python -m experiments.reproduce`); do not edit by hand.", ""]
     block = [README_BEGIN, ""]
     demo = demo_root / "report.md"
     if demo.exists():
-        block += ["### The demo (`bash scripts/demo.sh`)", ""] + report_body(demo, docs, "demo", link) + [""]
+        body = report_body(demo, docs, "demo", docs.name)
+        full += ["## The demo (`bash scripts/demo.sh`)", ""] + body + [""]
         frame = docs / "closed_loop_rlft.png"
-        if video_frame(demo_root / "eval" / "rlft" / "videos", frame):
-            block += ["A closed-loop rollout of the RLFT policy (frame of "
-                      f"`{demo_root}/eval/rlft/videos/*.mp4`):", "", f"![closed-loop RLFT]({link}/{frame.name})", ""]
+        if video_frame(demo_root / "eval" / "closed" / "rlft" / "videos", frame):
+            full += ["A closed-loop rollout of the RLFT policy (a frame of "
+                     f"`{demo_root}/eval/closed/rlft/videos/*.mp4`):", "", f"![closed-loop RLFT]({docs.name}/{frame.name})", ""]
+        head = [x for x in body[:6] if x and not x.startswith("#")][:2]
+        block += head + [""] + [x.replace(f"]({docs.name}/", f"]({link}/") for x in sections(body, README_SECTIONS)]
     rep = reproduce_root / "report.md"
     if rep.exists():
-        block += ["### The experiments (`python -m experiments.reproduce`)", ""] + \
-            report_body(rep, docs, "reproduce", link) + [""]
-    block.append(README_END)
+        full += ["## The experiments (`python -m experiments.reproduce`)", ""] + report_body(rep, docs, "reproduce", docs.name)
+    block += ["", f"The full reports, with the grid's ablations and controls: [docs/results.md]"
+              f"({results.relative_to(readme.parent).as_posix() if results.is_relative_to(readme.parent) else results}).",
+              "", README_END]
+    results.write_text("\n".join(full) + "\n")
     text = readme.read_text()
     if README_BEGIN in text and README_END in text:
-        head, rest = text.split(README_BEGIN, 1)
+        head_text, rest = text.split(README_BEGIN, 1)
         tail = rest.split(README_END, 1)[1]
     else:
         raise SystemExit(f"error: {readme} has no results block: add the lines\n{README_BEGIN}\n{README_END}")
-    readme.write_text(head + "\n".join(block) + tail)
+    readme.write_text(head_text + "\n".join(block) + tail)

@@ -4,20 +4,23 @@ The grid (each cell once per seed):
   SFT          sft (the default), blackout (black images), no_route (prompt without the route)
   RLFT         from each seed's default SFT: w_o in {0, 0.25, 0.5, 0.75, 1}, alpha in {0, 0.1, 0.3, 0.5, 0.7},
                token- vs sequence-level reward (w_o = 0.5, alpha = 0.7, token is the shared default cell),
-               and the no-reward control (the default cell with reward.scale = 0)
-  evaluation   every run on the eval split, open loop (one plan per scene, `--replan-every` = horizon);
-               constant velocity, SFT and default RLFT also closed loop (re-plan every eval.replan_every)
+               and two controls: no reward (reward.scale = 0) and shuffled rewards (reward.shuffle);
+               the claim's cells (w_o = 0.5 and both controls) on --rl-seeds RL seeds per SFT seed
+  evaluation   every run on the eval split, open loop (one plan per scene, `--replan-every` = horizon), the
+               claim's cells and SFT with --samples sampled plans per scene; constant velocity, SFT and default
+               RLFT also closed loop (re-plan every eval.replan_every)
 
 Every step is a real command (`python -m learner ...`, `python -m sim.closed_loop_eval ...`), run in
 its own process and logged to runs/reproduce/logs/. RLFT runs as the demo does, `python -m learner` with
 `python -m actors --n 2` as real processes over Zenoh (each cell on its own loopback port), so the grid
 measures the system users run; `--rlft-mode serial` runs it on-policy in the learner process instead
 (deterministic per seed, but it trains on lag-0 rollouts only and moves the policy less in the same
-steps: README, What we learned). The run is resumable: a
+steps: docs/notebook.md). The run is resumable: a
 finished step (its DONE marker) is skipped, an interrupted training run resumes from its newest
 checkpoint. It uses a GPU when present, since every command picks CUDA where it exists. At the end it
-writes runs/reproduce/report.md (imitation, planning and ablation tables, mean ± std over seeds),
-results.json, and the w_o trade-off plot.
+writes runs/reproduce/report.md (imitation, planning and ablation tables, mean ± std over seeds; the claim
+as paired comparisons pooled over seeds, against SFT and against both controls), results.json, and the w_o
+trade-off plot.
 """
 from __future__ import annotations
 
@@ -31,7 +34,8 @@ import time
 from pathlib import Path
 
 from experiments.grid_report import update_readme, write_report
-from experiments.grid import (SFT_VARIANTS, DEFAULT_RLFT, RLFT_VARIANTS, OPEN_LOOP_K, Step, sft_dir, rlft_dir, eval_dir, final_checkpoint)
+from experiments.grid import (CLAIM_CELLS, DEFAULT_RLFT, OPEN_LOOP_K, RLFT_VARIANTS, SFT_VARIANTS, Step, eval_dir,
+                              final_checkpoint, rl_seed_value, rlft_dir, sft_dir)
 from experiments.launch import free_port, loopback_args
 
 def plan(args: argparse.Namespace) -> list[Step]:
@@ -44,15 +48,17 @@ def plan(args: argparse.Namespace) -> list[Step]:
     sft_eval = ["--eval-scenes", args.eval_scenes] if args.eval_scenes else []
     steps: list[Step] = []
 
-    def evaluate(name: str, seed: int | None, policy: str, needs: tuple[str, ...], loops: tuple[str, ...]) -> None:
+    def evaluate(name: str, seed: int | None, policy: str, needs: tuple[str, ...], loops: tuple[str, ...],
+                 rl_seed: int | None = None, samples: bool = False) -> None:
         for loop in loops:
-            out = eval_dir(root, name, seed, loop)
+            out = eval_dir(root, name, seed, loop, rl_seed)
             k = OPEN_LOOP_K if loop == "open" else None
+            sampled = samples and loop == "open" and args.samples > 0  # the claim's cells: sampled-plan cost too
             steps.append(Step(
                 f"eval/{loop}/{out.name}",
                 [*py, "-m", "sim.closed_loop_eval", "--policy", policy, "--out", str(out), *eval_scenes,
                  "--num-scenes", str(args.num_eval_scenes), "--workers", str(args.eval_workers), *common,
-                 *(["--replan-every", str(k)] if k else [])],
+                 *(["--replan-every", str(k)] if k else []), *(["--samples", str(args.samples)] if sampled else [])],
                 out, needs))
 
     evaluate("constant_velocity", None, "constant_velocity", (), ("open", "closed"))
@@ -67,25 +73,27 @@ def plan(args: argparse.Namespace) -> list[Step]:
                  f"--set=sft.seed={seed}", *[f"--set={s}" for s in sets]],
                 out, resumable=True))
             loops = ("open", "closed") if variant == "sft" else ("open",)
-            evaluate(variant, seed, f"@{out}", (f"sft/{out.name}",), loops)
+            evaluate(variant, seed, f"@{out}", (f"sft/{out.name}",), loops, samples=variant == "sft")
         base = f"sft/{sft_dir(root, 'sft', seed).name}"
         for variant, sets in RLFT_VARIANTS.items():
             if variant not in args.rlft_variants:
                 continue
-            out = rlft_dir(root, variant, seed)
             serial = args.rlft_mode == "serial"
-            seeds = [f"--set=rl.seed={seed}", f"--set=actor.seed={seed}"]
-            steps.append(Step(
-                f"rlft/{out.name}",
-                [*py, "-m", "learner", "--stage", "rlft", *(["--serial"] if serial else []),
-                 "--init", f"@{sft_dir(root, 'sft', seed)}", "--out", str(out), *scenes, *common, *seeds,
-                 *[f"--set={s}" for s in sets]],
-                out, (base,), resumable=True, actors=0 if serial else args.actors,
-                companion=None if serial else [*py, "-m", "actors", "--n", str(args.actors), "--run", out.name,
-                                               *scenes, *actor_sets(common), *seeds,
-                                               *actor_sets([f"--set={s}" for s in sets])]))
-            loops = ("open", "closed") if variant == DEFAULT_RLFT else ("open",)
-            evaluate(f"rlft_{variant}", seed, f"@{out}", (f"rlft/{out.name}",), loops)
+            for r in range(args.rl_seeds if variant in CLAIM_CELLS else 1):
+                out = rlft_dir(root, variant, seed, r)
+                seeds = [f"--set=rl.seed={rl_seed_value(seed, r)}", f"--set=actor.seed={rl_seed_value(seed, r)}"]
+                steps.append(Step(
+                    f"rlft/{out.name}",
+                    [*py, "-m", "learner", "--stage", "rlft", *(["--serial"] if serial else []),
+                     "--init", f"@{sft_dir(root, 'sft', seed)}", "--out", str(out), *scenes, *common, *seeds,
+                     *[f"--set={s}" for s in sets]],
+                    out, (base,), resumable=True, actors=0 if serial else args.actors,
+                    companion=None if serial else [*py, "-m", "actors", "--n", str(args.actors), "--run", out.name,
+                                                   *scenes, *actor_sets(common), *seeds,
+                                                   *actor_sets([f"--set={s}" for s in sets])]))
+                loops = ("open", "closed") if variant == DEFAULT_RLFT else ("open",)
+                evaluate(f"rlft_{variant}", seed, f"@{out}", (f"rlft/{out.name}",), loops, rl_seed=r,
+                         samples=variant in CLAIM_CELLS)
     return steps
 
 
@@ -215,11 +223,16 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="config override for every run, repeatable (e.g. --set rl.steps=20)")
     p.add_argument("--scenes", default=None, metavar="GLOB", help="training scenes (default: data.train_glob)")
     p.add_argument("--eval-scenes", default=None, metavar="GLOB", help="eval scenes (default: data.eval_glob)")
-    p.add_argument("--num-eval-scenes", type=int, default=500, help="eval scenes per evaluation, 0 = all (default: 500)")
+    p.add_argument("--num-eval-scenes", type=int, default=2000,
+                   help="eval scenes per evaluation, 0 = all (default: 2000)")
+    p.add_argument("--rl-seeds", type=int, default=3,
+                   help="RL seeds per SFT seed of the claim's cells: RLFT at w_o = 0.5 and both controls (default: 3)")
+    p.add_argument("--samples", type=int, default=4,
+                   help="sampled plans per scene scored in the claim cells' open-loop evaluations (default: 4)")
     p.add_argument("--eval-workers", type=int, default=1, help="worker processes of each closed-loop evaluation")
     p.add_argument("--rlft-mode", choices=("distributed", "serial"), default="distributed",
                    help="RLFT as learner + actor processes over Zenoh, as in the demo (default), or --serial "
-                        "in the learner process")
+                        "in the learner process (see docs/notebook.md)")
     p.add_argument("--actors", type=int, default=2, help="actor processes of each distributed RLFT run (default: 2)")
     p.add_argument("--sft-variants", nargs="+", default=list(SFT_VARIANTS), choices=list(SFT_VARIANTS),
                    help="SFT cells to run (default: all)")
@@ -247,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0
 
     root.mkdir(parents=True, exist_ok=True)
-    report = write_report(root, args.seeds)
+    report = write_report(root, args.seeds, args.rl_seeds)
     print(report.read_text())
     print(f"wrote {report}, {root / 'results.json'}")
     if args.update_readme:

@@ -7,9 +7,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from experiments import grid, grid_report as reproduce_report, reproduce
+from sim import compare
+from tests.fixtures import EVAL_KEYS, eval_lines, write_eval
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = str(ROOT / "configs" / "tiny.toml")
@@ -30,7 +33,7 @@ def grid_args(root: Path, out: Path) -> list[str]:
     return ["--out", str(out), "--config", TINY, "--scenes", str(root / "train" / "*"),
             "--eval-scenes", str(root / "eval" / "*"), "--num-eval-scenes", "3", "--set", "sft.steps=2",
             "--set", "sft.eval_every=2", "--set", "rl.steps=2", "--seeds", "0", "--sft-variants", "sft",
-            "--rlft-variants", "w_o=0.5", "--jobs", "2"]
+            "--rlft-variants", "w_o=0.5", "--rl-seeds", "1", "--samples", "2", "--jobs", "2"]
 
 
 def test_grid_runs_real_commands_resumes_and_reports(tiny_scenes, tmp_path, capsys, monkeypatch):
@@ -40,17 +43,21 @@ def test_grid_runs_real_commands_resumes_and_reports(tiny_scenes, tmp_path, caps
     assert reproduce.main(args) == 0, capsys.readouterr().out[-3000:]
     first = capsys.readouterr().out
     assert "8 steps, 0 already done, 8 to run" in first  # CV, SFT and RLFT: each run plus open and closed loop
-    for step in ("sft/sft_s0", "rlft/w_o0.5_s0", "eval/open/sft_s0", "eval/closed/rlft_w_o0.5_s0"):
+    for step in ("sft/sft_s0", "rlft/w_o0.5_s0_r0", "eval/open/sft_s0", "eval/closed/rlft_w_o0.5_s0_r0"):
         assert (out / step / "DONE").exists(), step
-    assert (out / "rlft" / "w_o0.5_s0" / "rollouts").exists(), "RLFT ran and archived its rollouts"
-    actors_log = (out / "logs" / "rlft__w_o0.5_s0.actors.log").read_text()
-    assert "joined run 'w_o0.5_s0'" in actors_log, "the actors ran as their own processes, over Zenoh"
-    assert json.loads((out / "rlft" / "w_o0.5_s0" / "DONE").read_text())["actors"] == 2
+    assert (out / "rlft" / "w_o0.5_s0_r0" / "rollouts").exists(), "RLFT ran and archived its rollouts"
+    actors_log = (out / "logs" / "rlft__w_o0.5_s0_r0.actors.log").read_text()
+    assert "joined run 'w_o0.5_s0_r0'" in actors_log, "the actors ran as their own processes, over Zenoh"
+    assert json.loads((out / "rlft" / "w_o0.5_s0_r0" / "DONE").read_text())["actors"] == 2
+    sampled = (out / "eval" / "open" / "rlft_w_o0.5_s0_r0" / "per_scene.jsonl").read_text().splitlines()
+    assert all(json.loads(x)["samples"]["k"] == 2 for x in sampled), "the claim's cells score sampled plans"
     results = json.loads((out / "results.json").read_text())
     assert set(results["metrics"]["open"]) == {"constant_velocity", "sft", "rlft_w_o=0.5"}
     report = (out / "report.md").read_text()
     assert "## Imitation (open loop)" in report and "| SFT | 1 |" in report and "RLFT (w_o = 0.5" in report
     assert "RLFT ran as `python -m learner` + 2 actor processes over Zenoh." in report
+    assert "- RLFT vs SFT (pooled over 1 runs), open loop, 3 paired scenes:" in report
+    assert (out / "compare" / "rlft_w_o=0.5_vs_sft_open" / "compare.json").exists()
 
     assert reproduce.main(args) == 0
     assert "8 already done, 0 to run" in capsys.readouterr().out, "finished steps are skipped"
@@ -64,18 +71,25 @@ def test_plan_counts_the_whole_grid_and_resumes_interrupted_training(tmp_path, c
     args = reproduce.parse_args(["--out", str(tmp_path), "--seeds", "0", "1"])
     steps = reproduce.plan(args)
     names = [s.name for s in steps]
-    per_seed = 3 + 4 + 11 + 12  # SFT runs, their evals (SFT closed too), RLFT runs, their evals (default closed too)
+    rl_runs = 9 + 3 * 3  # the ablations once, the claim's cells (w_o = 0.5, both controls) on 3 RL seeds
+    per_seed = 3 + 4 + rl_runs + rl_runs + 3  # SFT runs, their evals (SFT closed too), RLFT runs, evals (+ closed)
     assert len(steps) == 2 + 2 * per_seed and len(set(names)) == len(names)
     by_name = {s.name: s for s in steps}
     assert all(n in by_name and names.index(n) < names.index(s.name) for s in steps for n in s.needs), \
         "every step comes after what it needs"
-    rl = by_name["rlft/w_o0.25_s1"]
-    assert "--serial" not in rl.argv and "--set=reward.w_o=0.25" in rl.argv and "--set=rl.seed=1" in rl.argv
-    assert rl.companion[1:5] == ["-m", "actors", "--n", "2"] and "--set=actor.seed=1" in rl.companion, \
+    rl = by_name["rlft/w_o0.25_s1_r0"]
+    assert "--serial" not in rl.argv and "--set=reward.w_o=0.25" in rl.argv and "--set=rl.seed=1000" in rl.argv
+    assert rl.companion[1:5] == ["-m", "actors", "--n", "2"] and "--set=actor.seed=1000" in rl.companion, \
         "RLFT runs as learner + 2 actor processes, as the demo does"
+    assert not any("reward." in a for a in rl.companion), "the learner's reward config wins: actors get none"
     assert rl.needs == ("sft/sft_s1",)
+    claim = [by_name[f"rlft/{v}_s1_r{r}"] for v in ("w_o0.5", "no_reward", "shuffled") for r in range(3)]
+    assert len({a for s in claim for a in s.argv if a.startswith("--set=rl.seed=")}) == 3, "3 RL seeds per cell"
+    assert "--set=reward.shuffle=true" in by_name["rlft/shuffled_s0_r2"].argv
+    assert "--samples" in by_name["eval/open/rlft_shuffled_s0_r2"].argv and "--samples" in by_name["eval/open/sft_s0"].argv
+    assert "--samples" not in by_name["eval/open/rlft_w_o0.25_s0_r0"].argv
     serial = {s.name: s for s in reproduce.plan(reproduce.parse_args(["--out", str(tmp_path), "--rlft-mode",
-                                                                      "serial"]))}["rlft/w_o0.25_s1"]
+                                                                      "serial"]))}["rlft/w_o0.25_s1_r0"]
     assert "--serial" in serial.argv and serial.companion is None
     sft = by_name["sft/blackout_s0"]
     (sft.out / "checkpoints" / "step_0000002").mkdir(parents=True)
@@ -93,46 +107,82 @@ def test_plan_counts_the_whole_grid_and_resumes_interrupted_training(tmp_path, c
     assert f"--init @{by_name['sft/sft_s1'].out}" in capsys.readouterr().out
 
 
-def fake_eval(root: Path, name: str, seed, loop: str, **metrics) -> None:
-    d = grid.eval_dir(root, name, seed, loop)
-    d.mkdir(parents=True)
-    base = {"ade_8s": 5.0, "overlap_rate": 0.2, "offroad_rate": 0.1, "route_progress": 1.0, "parse_failure_rate": 0.0}
-    rec = {**base, **metrics}
-    (d / "metrics.json").write_text(json.dumps({"num_scenes": 500, "open_loop": rec, "closed_loop": rec}))
+N = 300  # scenes of the fake evaluations
 
 
-def test_report_gives_mean_and_spread_and_checks_the_claim(tmp_path):
-    for seed, (ov, off) in enumerate(((0.20, 0.10), (0.30, 0.14))):
-        fake_eval(tmp_path, "sft", seed, "open", overlap_rate=ov, offroad_rate=off)
-        fake_eval(tmp_path, "rlft_w_o=0.5", seed, "open", overlap_rate=ov - 0.05, offroad_rate=off - 0.04, ade_8s=5.2)
-        fake_eval(tmp_path, "rlft_w_o=0", seed, "open", overlap_rate=ov - 0.08, offroad_rate=off + 0.02)
-    report = reproduce_report.write_report(tmp_path, [0, 1]).read_text()
-    assert "| SFT | 2 | 5.000 ± 0.000 | 0.250 ± 0.071 |" in report  # overlap (0.2, 0.3): mean 0.25, std 0.0707
-    assert "open loop, mean over seeds: overlap rate -20.0%, off-road rate -33.3%, ADE@8s +4.0% → the claim holds" in report
-    assert "seed 0: -25.0% / -40.0% / +4.0% (holds); seed 1: -16.7% / -28.6% / +4.0% (holds)" in report
+def fake_eval(root: Path, name: str, seed, loop: str, rl_seed=None, overlap=30, offroad=20, ade=5.0, shift=0) -> None:
+    """An eval directory with per-scene lines: the first `overlap` / `offroad` scenes (from `shift`) fail."""
+    d = grid.eval_dir(root, name, seed, loop, rl_seed)
+    ov, off = np.zeros(N), np.zeros(N)
+    ov[shift:shift + overlap], off[shift:shift + offroad] = 1, 1
+    lines = eval_lines(ov, off, np.full(N, ade))
+    write_eval(d, lines)
+    loop_means = {k: float(np.mean([x["open_loop"][k] for x in lines])) for k in EVAL_KEYS}
+    (d / "metrics.json").write_text(json.dumps({"num_scenes": N, "open_loop": loop_means, "closed_loop": loop_means}))
+
+
+def test_report_pools_the_claim_over_runs_and_judges_it_against_the_controls(tmp_path):
+    for seed in (0, 1):
+        fake_eval(tmp_path, "sft", seed, "open", overlap=60, offroad=40)
+        for r in (0, 1):
+            fake_eval(tmp_path, "rlft_w_o=0.5", seed, "open", r, overlap=30 + r, offroad=20, ade=5.1)
+            fake_eval(tmp_path, f"rlft_{grid.SHUFFLED}", seed, "open", r, overlap=58, offroad=41)
+        fake_eval(tmp_path, "rlft_w_o=0", seed, "open", 0, overlap=50, offroad=45)
+    report = reproduce_report.write_report(tmp_path, [0, 1], rl_seeds=2).read_text()
+    assert "| SFT | 2 | 5.000 ± 0.000 | 0.200 ± 0.000 |" in report
+    line = next(x for x in report.splitlines() if x.startswith("- RLFT vs SFT (pooled over 4 runs), open loop"))
+    pooled = compare.compare_pooled([(grid.eval_dir(tmp_path, "sft", s, "open"),
+                                      grid.eval_dir(tmp_path, "rlft_w_o=0.5", s, "open", r)) for s in (0, 1) for r in (0, 1)])
+    r = pooled.rates["open_loop"]["overlap_rate"]
+    assert r.fixed == 4 * 60 - (30 + 31) * 2 and r.broken == 0 and pooled.num_scenes == 4 * N
+    assert f"McNemar p = {r.mcnemar_p:.2g}" in line and "→ **holds**" in line
+    assert "spread over the 4 runs: overlap rate -50.0 … -48.3 %" in report
+    vs_control = next(x for x in report.splitlines() if x.startswith("- RLFT vs the shuffled-reward control"))
+    assert "→ **holds**" in vs_control
+    sham = next(x for x in report.splitlines() if x.startswith("- the shuffled-reward control vs SFT"))
+    assert "**not shown**" in sham
+    assert "## Controls (open loop)" in report and "RLFT, shuffled reward (control)" in report
     assert "RLFT, w_o = 0" in report and (tmp_path / "wo_tradeoff.png").stat().st_size > 1000
-    for seed in (0, 1):  # ADE 12% worse: the claim fails
-        (grid.eval_dir(tmp_path, "rlft_w_o=0.5", seed, "open") / "metrics.json").unlink()
-        grid.eval_dir(tmp_path, "rlft_w_o=0.5", seed, "open").rmdir()
-        fake_eval(tmp_path, "rlft_w_o=0.5", seed, "open", overlap_rate=0.1, offroad_rate=0.05, ade_8s=5.6)
-    assert "does NOT hold" in reproduce_report.write_report(tmp_path, [0, 1]).read_text()
+    for seed in (0, 1):  # ADE 12 % worse: the claim is not shown
+        for r in (0, 1):
+            d = grid.eval_dir(tmp_path, "rlft_w_o=0.5", seed, "open", r)
+            (d / "metrics.json").unlink()
+            (d / "per_scene.jsonl").unlink()
+            d.rmdir()
+            fake_eval(tmp_path, "rlft_w_o=0.5", seed, "open", r, overlap=10, offroad=5, ade=5.6)
+    report = reproduce_report.write_report(tmp_path, [0, 1], rl_seeds=2).read_text()
+    line = next(x for x in report.splitlines() if x.startswith("- RLFT vs SFT (pooled over 4 runs), open loop"))
+    assert "**not shown** (ADE@8s's interval reaches past +10 %)" in line
+
+
+def test_the_claim_pools_only_the_runs_both_sides_have(tmp_path):
+    fake_eval(tmp_path, "sft", 0, "open", overlap=60)
+    fake_eval(tmp_path, "sft", 1, "open", overlap=10)
+    fake_eval(tmp_path, "rlft_w_o=0.5", 0, "open", 0, overlap=30)  # seed 1 not finished
+    c, runs = reproduce_report.pooled(tmp_path, "sft", "rlft_w_o=0.5", [0, 1], "open", 3)
+    assert len(runs) == 1 and c.num_scenes == N and c.rates["open_loop"]["overlap_rate"].fixed == 30
 
 
 def test_readme_block_is_rewritten_from_the_reports(tmp_path):
     rep, demo, docs = tmp_path / "rep", tmp_path / "demo", tmp_path / "docs" / "results"
     fake_eval(rep, "sft", 0, "open")
-    fake_eval(rep, "rlft_w_o=0", 0, "open")
+    fake_eval(rep, "rlft_w_o=0", 0, "open", 0, overlap=20)
     reproduce_report.write_report(rep, [0])
     demo.mkdir()
-    (demo / "report.md").write_text("# demo\n\n## Planning\n\n| a |\n\n![p](planning.png)\n")
+    (demo / "report.md").write_text("# demo\n\nEmbedded default.\n\n## Planning, open loop\n\n| a |\n\n"
+                                    "## RLFT against SFT and against the control\n\n- RLFT vs SFT: p = 0.01\n\n"
+                                    "## Imitation, open loop\n\n| b |\n\n![p](planning.png)\n")
     (demo / "planning.png").write_bytes(b"png")
     readme = tmp_path / "README.md"
     readme.write_text(f"# X\n\nintro\n\n{reproduce_report.README_BEGIN}\nold numbers\n{reproduce_report.README_END}\n\n## After\n")
     reproduce_report.update_readme(readme, rep, demo, docs)
     text = readme.read_text()
     assert "old numbers" not in text and text.startswith("# X\n\nintro\n") and text.endswith("## After\n")
-    assert "#### Planning" in text and "![p](docs/results/demo_planning.png)" in text
-    assert "(docs/results/reproduce_wo_tradeoff.png)" in text and (docs / "reproduce_wo_tradeoff.png").exists()
+    assert "#### Planning, open loop" in text and "- RLFT vs SFT: p = 0.01" in text and "| b |" not in text
+    assert "[docs/results.md](docs/results.md)" in text
+    full = (tmp_path / "docs" / "results.md").read_text()
+    assert "| b |" in full and "![p](results/demo_planning.png)" in full and (docs / "demo_planning.png").exists()
+    assert "(results/reproduce_wo_tradeoff.png)" in full and (docs / "reproduce_wo_tradeoff.png").exists()
     reproduce_report.update_readme(readme, rep, demo, docs)
     assert readme.read_text() == text, "regenerating gives the same README"
 
@@ -142,15 +192,6 @@ def test_the_default_cell_is_the_configs_alpha():
 
     assert float(grid.DEFAULT_ALPHA) == load_config().rl.alpha
     assert load_config().reward.w_o == 0.5 and load_config().reward.level == "token"
-
-
-def test_the_claim_compares_only_the_seeds_both_rows_have():
-    sft = {"seed": [0, 1], "overlap_rate": [0.10, 0.02], "offroad_rate": [0.10, 0.05], "ade_8s": [2.0, 1.0]}
-    rlft = {"seed": [0], "overlap_rate": [0.09], "offroad_rate": [0.09], "ade_8s": [2.1]}
-    data = {"open": {"sft": sft, f"rlft_{grid.DEFAULT_RLFT}": rlft}, "closed": {}}
-    (line,) = reproduce_report.claim_lines(data)
-    # against seed 0's SFT alone: -10 % / -10 % / +5 %; against the 2-seed mean it would be +50 % overlap
-    assert "seed 0 only" in line and "overlap rate -10.0%" in line and "the claim holds" in line
 
 
 def test_report_says_how_the_rlft_cells_ran(tmp_path):
@@ -170,23 +211,16 @@ def test_the_compute_line_splits_sft_rlft_and_evaluation():
     assert "SFT 10 min" in line and "RLFT 3 min" in line and "evaluation 0 min" in line
 
 
-def test_report_sets_rlft_beside_the_no_reward_control(tmp_path):
-    for seed in (0, 1):
-        fake_eval(tmp_path, "sft", seed, "open", overlap_rate=0.20, offroad_rate=0.10)
-        fake_eval(tmp_path, "rlft_w_o=0.5", seed, "open", overlap_rate=0.15, offroad_rate=0.08)
-    assert "no reward" not in reproduce_report.write_report(tmp_path, [0, 1]).read_text()  # no control run: no section
-    for seed in (0, 1):
-        fake_eval(tmp_path, f"rlft_{grid.NO_REWARD}", seed, "open", overlap_rate=0.16, offroad_rate=0.11)
-    report = reproduce_report.write_report(tmp_path, [0, 1]).read_text()
-    assert "## Control: the same RLFT with no reward (open loop)" in report
-    assert "| RLFT, no reward (control) | 2 | 5.000 ± 0.000 | 0.160 ± 0.000 | 0.110 ± 0.000 |" in report
-    assert "open loop, mean over seeds: overlap rate -20.0%, off-road rate +10.0%, ADE@8s +0.0% → read as RLFT's, " \
-           "the claim does NOT hold" in report
-
-
 def test_the_no_reward_cell_zeroes_every_reward():
     from magnified.config import load_config
     from magnified.rl.rewards import Reward
 
     cfg = load_config(None, list(grid.RLFT_VARIANTS[grid.NO_REWARD]))
     assert cfg.reward.scale == 0.0 and Reward(cfg.reward).weights == {} and Reward(cfg.reward).parse_failure_penalty == 0
+
+
+def test_the_shuffled_cell_permutes_the_rewards():
+    from magnified.config import load_config
+
+    assert load_config(None, list(grid.RLFT_VARIANTS[grid.SHUFFLED])).reward.shuffle is True
+    assert grid.SHUFFLED in grid.CLAIM_CELLS and grid.NO_REWARD in grid.CLAIM_CELLS
