@@ -13,7 +13,7 @@ import pytest
 from sim.scenes.womd import SceneDataset, write_scenes
 from test_womd import random_scene
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def run(*args: str) -> subprocess.CompletedProcess:

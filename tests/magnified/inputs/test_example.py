@@ -11,7 +11,7 @@ from magnified.inputs.raster import render
 from magnified.inputs.tokenizer import BuiltinTokenizer, HFTokenizer
 from magnified.inputs.codec import decode_plan
 from tests.fixtures import AgentSpec, straight_road_scene
-from tests.magnified.test_tokenizer import train_hf_tokenizer
+from tests.magnified.inputs.test_tokenizer import train_hf_tokenizer
 
 
 def _scene(**kwargs):

@@ -15,7 +15,7 @@ from magnified.io.archive import (BEV_TOPIC, PLAN_TOPIC, ROLLOUTS_TOPIC, Archive
 from magnified.io.foxglove import classes_from_schema
 from magnified.io.rollout import example_rollout
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 CONFIG = {"rl": {"alpha": 0.1}, "transport": {"run": "demo"}}
 
 

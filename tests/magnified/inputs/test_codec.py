@@ -10,7 +10,7 @@ from magnified.inputs.tokenizer import BuiltinTokenizer, HFTokenizer
 from magnified.inputs.codec import (STATUSES, align_tokens, decode_plan, encode_plan, future_waypoints,
                                        upsample)
 from tests.fixtures import straight_road_scene
-from tests.magnified.test_tokenizer import train_hf_tokenizer
+from tests.magnified.inputs.test_tokenizer import train_hf_tokenizer
 
 PLAN = "4.87, -0.44 and 5.23, -0.53 and 5.60, -0.64"
 
