@@ -323,8 +323,11 @@ def update_readme(readme: Path, reproduce_root: Path, demo_root: Path, docs: Pat
         if video_frame(demo_root / "eval" / "closed" / "rlft" / "videos", frame):
             full += ["A closed-loop rollout of the RLFT policy (a frame of "
                      f"`{demo_root}/eval/closed/rlft/videos/*.mp4`):", "", f"![closed-loop RLFT]({docs.name}/{frame.name})", ""]
-        head = [x for x in body[:6] if x and not x.startswith("#")][:2]
-        block += head + [""] + [x.replace(f"]({docs.name}/", f"]({link}/") for x in sections(body, README_SECTIONS)]
+        for x in [x for x in body[:6] if x and not x.startswith("#")][:2]:
+            block += [x, ""]
+        block += [x.replace(f"]({docs.name}/", f"]({link}/") for x in sections(body, README_SECTIONS)]
+        while block[-1] == "":
+            block.pop()
     rep = reproduce_root / "report.md"
     if rep.exists():
         full += ["## The experiments (`python -m experiments.reproduce`)", ""] + report_body(rep, docs, "reproduce", docs.name)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import multiprocessing as mp
 import re
 import sys
 import time
@@ -89,6 +90,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, help="generator seed (default: data.seed)")
     parser.add_argument("--source", choices=sorted(SCENE_SOURCES), help="scene source (default: data.source)")
     parser.add_argument("--env", help="highway-env id for --source highway (default: data.highway_env)")
+    parser.add_argument("--workers", type=int, default=2,
+                        help="processes writing the train and eval splits side by side (default: 2; 1 = one after the other)")
     add_config_args(parser)
     args = parser.parse_args(argv)
     try:
@@ -101,8 +104,14 @@ def main(argv: list[str] | None = None) -> int:
         else:
             splits = [(data.train_dir, num, seed),
                       (data.eval_dir, data.num_eval_scenes, seed + EVAL_SEED_OFFSET)]
-        for out_dir, num, split_seed in splits:
-            print(make_split(source, out_dir, num, split_seed, data.scenes_per_shard, env_id), flush=True)
+        jobs = [(source, out_dir, n, split_seed, data.scenes_per_shard, env_id) for out_dir, n, split_seed in splits]
+        if len(jobs) == 1 or args.workers <= 1:
+            for job in jobs:
+                print(make_split(*job), flush=True)
+        else:  # the two splits side by side, one process each: each split's bytes depend only on its seed
+            with mp.get_context("spawn").Pool(min(args.workers, len(jobs))) as pool:
+                for line in pool.starmap(make_split, jobs):
+                    print(line, flush=True)
     except ConfigError as e:
         print(f"make_scenes: error: {e}", file=sys.stderr)
         return 2

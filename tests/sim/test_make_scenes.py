@@ -52,6 +52,14 @@ def test_no_arguments_writes_the_configured_train_and_eval_splits(tmp_path, caps
     assert sorted(p.name for p in train.iterdir()) == ["scenes.tfrecord-00000-of-00002", "scenes.tfrecord-00001-of-00002"]
     ids = [s.scenario_id for s in iter_scenes(str(evals / "*"))]
     assert len(ids) == 2 and all("-s1000005-" in i for i in ids)
+    # One process after the other writes the same bytes as the two side by side.
+    one = tmp_path / "one"
+    assert main(["--set", f"data.train_dir={one / 'train'}", "--set", f"data.eval_dir={one / 'eval'}", "--set",
+                 "data.seed=2", "--set", "data.num_train_scenes=3", "--set", "data.num_eval_scenes=2", "--set",
+                 "data.scenes_per_shard=2", "--workers", "1"]) == 0
+    for split in ("train", "eval"):
+        for shard in sorted((tmp_path / split).iterdir()):
+            assert (one / split / shard.name).read_bytes() == shard.read_bytes(), shard.name
     # A rerun with another shard count replaces the old shards instead of mixing with them.
     assert main(["--out", str(train), "--num-scenes", "3", "--seed", "2", "--set", "data.scenes_per_shard=5"]) == 0
     assert [p.name for p in train.iterdir()] == ["scenes.tfrecord-00000-of-00001"]
