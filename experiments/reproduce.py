@@ -57,7 +57,8 @@ def plan(args: argparse.Namespace) -> list[Step]:
             steps.append(Step(
                 f"eval/{loop}/{out.name}",
                 [*py, "-m", "sim.closed_loop_eval", "--policy", policy, "--out", str(out), *eval_scenes,
-                 "--num-scenes", str(args.num_eval_scenes), "--workers", str(args.eval_workers), *common,
+                 "--num-scenes", str(args.num_eval_scenes if loop == "open" else args.num_closed_scenes),
+                 "--workers", str(args.eval_workers), *common,
                  *(["--replan-every", str(k)] if k else []), *(["--samples", str(args.samples)] if sampled else [])],
                 out, needs))
 
@@ -225,6 +226,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--eval-scenes", default=None, metavar="GLOB", help="eval scenes (default: data.eval_glob)")
     p.add_argument("--num-eval-scenes", type=int, default=2000,
                    help="eval scenes per evaluation, 0 = all (default: 2000)")
+    p.add_argument("--num-closed-scenes", type=int, default=500,
+                   help="eval scenes per closed-loop evaluation, 0 = all (default: 500)")
     p.add_argument("--rl-seeds", type=int, default=3,
                    help="RL seeds per SFT seed of the claim's cells: RLFT at w_o = 0.5 and both controls (default: 3)")
     p.add_argument("--samples", type=int, default=4,

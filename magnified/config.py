@@ -151,7 +151,7 @@ class RLConfig:
     value_coef: float = _f(0.5, "value-loss coefficient c_v")
     value_lr: float = _f(1e-3, "learning rate of the value head, constant from the first step; 0 = the policy's")
     kl_estimator: str = _f("exact", "exact (full vocabulary) | k1 | k3")
-    temperature: float = _f(1.0, "sampling temperature of the actors")
+    temperature: float = _f(1.0, "sampling temperature of the actors; the learner's log-probs, KL and importance weights use it too")
     importance_clip: float = _f(0.0, "truncate importance weights pi/mu at this value; 0 disables them")
     grad_clip: float = _f(1.0, "gradient-norm clip")
     max_policy_lag: int = _f(4, "drop rollouts more than this many versions old")
@@ -164,6 +164,8 @@ class RLConfig:
     def __post_init__(self) -> None:
         if self.kl_estimator not in ("exact", "k1", "k3"):
             raise ConfigError(f"rl.kl_estimator must be exact, k1 or k3, not {self.kl_estimator!r}")
+        if not self.temperature > 0:
+            raise ConfigError(f"rl.temperature must be > 0, not {self.temperature}")
 
 
 @dataclass(frozen=True)

@@ -51,6 +51,13 @@ def normalise(x: torch.Tensor, mask: torch.Tensor, eps: float = 1e-8) -> torch.T
     return (x - mean) / torch.sqrt(var + eps) * mask
 
 
+def token_logprobs(logits: torch.Tensor, actions: torch.Tensor, temperature: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """log pi_T(a_t | s_t) (B, L) of the taken actions and the full log-softmax (B, L, V), at the sampling
+    temperature T: the distribution the actors sampled from and recorded (rl.temperature)."""
+    logp_all = F.log_softmax(logits.float() / temperature, dim=-1)  # (B, L, V)
+    return logp_all.gather(-1, actions[..., None]).squeeze(-1), logp_all
+
+
 def kl_to_reference(logits: torch.Tensor, ref_logits: torch.Tensor, actions: torch.Tensor,
                     estimator: str = "exact") -> torch.Tensor:
     """Per-token KL(pi || pi_ref) (B, L).
@@ -93,6 +100,7 @@ def rl_loss(
     kl_estimator: str = "exact",
     behaviour_logprobs: torch.Tensor | None = None,
     importance_clip: float = 0.0,
+    temperature: float = 1.0,
 ) -> RLLoss:
     """The loss of DESIGN.md.
 
@@ -101,11 +109,15 @@ def rl_loss(
     rewards (B, L): per-token rewards (already placed, token- or sequence-level)
     mask (B, L) bool: True up to and including EOS (padding after EOS is masked out)
     behaviour_logprobs (B, L): the actor's sampling log-probs, for truncated importance weights
+    temperature: rl.temperature; the log-probs, the KL and the importance weights are those of pi / T and
+    pi_ref / T, the distributions the actors sample from
     """
+    if not temperature > 0:
+        raise ValueError(f"temperature must be > 0, not {temperature}")
     maskf = mask.float()
     batch = logits.shape[0]
-    logp_all = F.log_softmax(logits.float(), dim=-1)  # (B, L, V)
-    logp = logp_all.gather(-1, actions[..., None]).squeeze(-1)  # (B, L)
+    logits, ref_logits = logits / temperature, ref_logits / temperature  # (B, L, V)
+    logp, logp_all = token_logprobs(logits, actions)  # (B, L), (B, L, V)
 
     returns = rewards_to_go(rewards.float(), mask, gamma)  # (B, L)
     adv_raw = (returns - values.detach().float()) * maskf  # (B, L)

@@ -64,7 +64,7 @@ class RLFTLearner:
         loss = rl_loss(out.logits, ref_out.logits, values, batch.actions, batch.rewards, batch.mask,
                        alpha=cfg.rl.alpha, gamma=cfg.rl.gamma, value_coef=cfg.rl.value_coef,
                        kl_estimator=cfg.rl.kl_estimator, behaviour_logprobs=batch.behaviour_logprobs,
-                       importance_clip=cfg.rl.importance_clip)
+                       importance_clip=cfg.rl.importance_clip, temperature=cfg.rl.temperature)
         t3 = time.perf_counter()
         self.optimizer.zero_grad(set_to_none=True)
         loss.total.backward()

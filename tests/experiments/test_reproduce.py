@@ -31,7 +31,8 @@ def tiny_scenes(tmp_path_factory):
 
 def grid_args(root: Path, out: Path) -> list[str]:
     return ["--out", str(out), "--config", TINY, "--scenes", str(root / "train" / "*"),
-            "--eval-scenes", str(root / "eval" / "*"), "--num-eval-scenes", "3", "--set", "sft.steps=2",
+            "--eval-scenes", str(root / "eval" / "*"), "--num-eval-scenes", "3", "--num-closed-scenes", "2",
+            "--set", "sft.steps=2",
             "--set", "sft.eval_every=2", "--set", "rl.steps=2", "--seeds", "0", "--sft-variants", "sft",
             "--rlft-variants", "w_o=0.5", "--rl-seeds", "1", "--samples", "2", "--jobs", "2"]
 
@@ -88,6 +89,8 @@ def test_plan_counts_the_whole_grid_and_resumes_interrupted_training(tmp_path, c
     assert "--set=reward.shuffle=true" in by_name["rlft/shuffled_s0_r2"].argv
     assert "--samples" in by_name["eval/open/rlft_shuffled_s0_r2"].argv and "--samples" in by_name["eval/open/sft_s0"].argv
     assert "--samples" not in by_name["eval/open/rlft_w_o0.25_s0_r0"].argv
+    closed = by_name["eval/closed/sft_s0"].argv
+    assert closed[closed.index("--num-scenes") + 1] == "500" and "--replan-every" not in closed
     serial = {s.name: s for s in reproduce.plan(reproduce.parse_args(["--out", str(tmp_path), "--rlft-mode",
                                                                       "serial"]))}["rlft/w_o0.25_s1_r0"]
     assert "--serial" in serial.argv and serial.companion is None

@@ -193,3 +193,26 @@ def test_default_size_and_config_errors():
         policy.encode(images, torch.zeros(1, 3, dtype=torch.long), torch.ones(1, 3, dtype=torch.bool))
     with pytest.raises(KeyError, match="backend"):
         build_policy(dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, backend="nope")), tok)
+
+
+def test_the_learner_scores_samples_at_their_temperature(setup):
+    """At T = 0.7 the learner's teacher-forced log-probs (magnified.rl.loss, as RLFTLearner calls it) equal
+    the actor's recorded ones, so unchanged weights give importance weights of 1 and a zero KL."""
+    from magnified.rl.loss import rl_loss, token_logprobs
+
+    cfg, tok, policy = setup
+    p = eos_biased(policy, tok, strength=3.0)
+    images, prompt_ids, prompt_mask = batch(cfg, tok, B=5)
+    out = p.sample(images, prompt_ids, prompt_mask, max_new_tokens=40, temperature=0.7,
+                   generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        logits = p(images, prompt_ids, prompt_mask, out.tokens).logits  # (B, L, V), at T = 1
+    lp, _ = token_logprobs(logits, out.tokens, temperature=0.7)
+    assert (lp - out.logprobs).abs()[out.mask].max().item() < 1e-4
+    zeros = torch.zeros_like(out.logprobs)
+    kwargs = dict(alpha=0.5, behaviour_logprobs=out.logprobs, importance_clip=100.0)
+    at_t = rl_loss(logits, logits, zeros, out.tokens, zeros, out.mask, temperature=0.7, **kwargs)
+    assert float(at_t.importance_weight_mean) == pytest.approx(1.0, abs=1e-4)
+    assert float(at_t.kl_per_token) == pytest.approx(0.0, abs=1e-6)
+    at_one, _ = token_logprobs(logits, out.tokens)  # what a learner ignoring rl.temperature computes
+    assert (at_one - out.logprobs).abs()[out.mask].max().item() > 0.05, "T matters: the check can fail"
