@@ -41,6 +41,7 @@ class Actor:
         self.generator = torch.Generator().manual_seed(self.seed)
         self.shard = scene_shard(len(dataset), index, count)
         self.version, self.planner, self.reward = -1, None, None
+        self.batches = 0  # batches sampled: with the actor id, what makes each scene's group id unique
         self.sent, self.started = 0, time.monotonic()
 
     def pull(self) -> None:
@@ -63,7 +64,8 @@ class Actor:
         rollouts = collect_rollouts(self.planner, self.reward, [self.dataset[int(i)] for i in picks],
                                     samples_per_scene=self.cfg.actor.samples_per_scene, run=self.run,
                                     actor_id=self.actor_id, policy_version=self.version, seed=self.seed,
-                                    generator=self.generator)
+                                    generator=self.generator, batch_index=self.batches)
+        self.batches += 1
         self.endpoint.send_rollouts(rollouts)
         self.sent += len(rollouts)
         return len(rollouts)

@@ -53,7 +53,8 @@ class SerialEndpoint:
         try:
             rollouts = collect_rollouts(self.planner, self.reward, [self.dataset[int(i)] for i in picks],
                                         samples_per_scene=per_scene, run=self.worker.run, actor_id=ACTOR_ID,
-                                        policy_version=self.version, seed=seed, generator=generator)
+                                        policy_version=self.version, seed=seed, generator=generator,
+                                        batch_index=self.made)
         finally:
             policy.train(was_training)
         self.made += len(rollouts)

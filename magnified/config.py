@@ -153,6 +153,10 @@ class RLConfig:
     kl_estimator: str = _f("exact", "exact (full vocabulary) | k1 | k3")
     temperature: float = _f(1.0, "sampling temperature of the actors; the learner's log-probs, KL and importance weights use it too")
     importance_clip: float = _f(0.0, "truncate importance weights pi/mu at this value; 0 disables them")
+    baseline: str = _f("value", "advantage baseline: value (the learned V(s_t), the paper's) | group (leave-one-out "
+                                "over the plans of one scene, per waypoint)")
+    advantage_norm: str = _f("batch", "advantage normalisation: batch (whiten over the batch's tokens, the paper's) | "
+                                      "none | group (divide by each group's std; needs baseline = group)")
     grad_clip: float = _f(1.0, "gradient-norm clip")
     max_policy_lag: int = _f(4, "drop rollouts more than this many versions old")
     sync_every: int = _f(1, "publish weights every N steps")
@@ -166,6 +170,12 @@ class RLConfig:
             raise ConfigError(f"rl.kl_estimator must be exact, k1 or k3, not {self.kl_estimator!r}")
         if not self.temperature > 0:
             raise ConfigError(f"rl.temperature must be > 0, not {self.temperature}")
+        if self.baseline not in ("value", "group"):
+            raise ConfigError(f"rl.baseline must be value or group, not {self.baseline!r}")
+        if self.advantage_norm not in ("batch", "none", "group"):
+            raise ConfigError(f"rl.advantage_norm must be batch, none or group, not {self.advantage_norm!r}")
+        if self.advantage_norm == "group" and self.baseline != "group":
+            raise ConfigError("rl.advantage_norm = group needs rl.baseline = group")
 
 
 @dataclass(frozen=True)

@@ -78,3 +78,39 @@ def test_no_glue_between_planners(pattern):
     glued = [f"{p.relative_to(ROOT)}:{i}" for p in _sources(*PACKAGES)
              for i, line in enumerate(p.read_text().splitlines(), 1) if re.search(pattern, line)]
     assert not glued, glued
+
+
+def test_no_import_circle_between_modules():
+    """import-linter's layers forbid circles between rooms; this forbids them between any two modules."""
+    import grimp  # import-linter's graph builder
+
+    graph = grimp.build_graph(*PACKAGES)
+    adjacency = {m: graph.find_modules_directly_imported_by(m) for m in graph.modules}
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    circles: list[list[str]] = []
+
+    def visit(v: str) -> None:  # Tarjan's strongly connected components
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in adjacency[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                circles.append(sorted(component))
+
+    for module in sorted(graph.modules):
+        if module not in index:
+            visit(module)
+    assert not circles, circles

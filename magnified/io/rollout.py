@@ -14,7 +14,8 @@ import numpy as np
 
 from magnified.io.protos import load_messages
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2 added group_id and waypoint_token_ends
+READABLE_VERSIONS = (1, 2)  # what the decoder accepts: old archives still read
 PROTO_PATH = Path(__file__).resolve().parent / "protos" / "rollout.proto"
 
 # Every reason a rollout can be rejected for, in the order the decoder checks them.
@@ -71,7 +72,10 @@ class RolloutData:
     sample_logprobs (T,) float32 [nats] under the sampling policy; token_rewards (T,) float32;
     waypoints (K, 2) float32 [m]; overlap_counts (K,) int32 c_t; offroad (K,) bool I_t;
     ego_box (5,) and agent_boxes (A, 5) float32 rows of x, y, length, width [m], heading [rad] at t0;
-    reward_terms {name: summed value}; created_unix_ns [ns].
+    reward_terms {name: summed value}; created_unix_ns [ns];
+    group_id: the plans sampled for one scene share it ("" when unknown, schema 1);
+    waypoint_token_ends (K,) int32: the token holding waypoint k's reward, waypoint k's tokens being
+    (end[k-1], end[k]] (empty when unknown, schema 1).
     """
 
     run: str
@@ -94,10 +98,12 @@ class RolloutData:
     agent_boxes: np.ndarray = field(default_factory=lambda: np.zeros((0, 5), np.float32))
     reward_terms: dict = field(default_factory=dict)
     created_unix_ns: int = field(default_factory=time.time_ns)
+    group_id: str = ""
+    waypoint_token_ends: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
 
     _DTYPES = {"raster": np.uint8, "prompt_ids": np.int32, "output_ids": np.int32, "sample_logprobs": np.float32,
                "token_rewards": np.float32, "waypoints": np.float32, "overlap_counts": np.int32, "offroad": bool,
-               "ego_box": np.float32, "agent_boxes": np.float32}
+               "ego_box": np.float32, "agent_boxes": np.float32, "waypoint_token_ends": np.int32}
 
     def __post_init__(self) -> None:
         for name, dtype in self._DTYPES.items():
@@ -127,6 +133,11 @@ class RolloutData:
                 raise ValueError(f"RolloutData.{name} has shape {got}, expected {shape} (None: any)")
         if self.raster.shape[0] < 1 or self.raster.shape[1] < 1:
             raise ValueError(f"RolloutData.raster is empty: shape {self.raster.shape}")
+        ends = self.waypoint_token_ends
+        if ends.ndim != 1 or ends.shape[0] not in (0, k):
+            raise ValueError(f"RolloutData.waypoint_token_ends has shape {ends.shape}, expected (0,) or ({k},)")
+        if ends.size and (ends.min() < 0 or ends.max() >= t or np.any(np.diff(ends) <= 0)):
+            raise ValueError("RolloutData.waypoint_token_ends must rise strictly within the output tokens")
 
     def equals(self, other: RolloutData) -> bool:
         """Field-by-field equality (arrays compared exactly, NaN equal to NaN)."""
@@ -152,7 +163,8 @@ class RolloutData:
             overlap_counts=_le(self.overlap_counts, "<i4"), offroad=self.offroad.astype(np.uint8).tobytes(),
             parse_ok=bool(self.parse_ok), parse_status=self.parse_status,
             ego_box=_le(self.ego_box, "<f4"), agent_boxes=_le(self.agent_boxes, "<f4"),
-            num_agents=self.agent_boxes.shape[0])
+            num_agents=self.agent_boxes.shape[0], group_id=self.group_id,
+            waypoint_token_ends=_le(self.waypoint_token_ends, "<i4"))
         msg.reward_terms.update(self.reward_terms)
         return msg
 
@@ -283,10 +295,10 @@ def _array(data: bytes, dtype: str, name: str, count: int | None = None) -> np.n
 
 
 def _from_proto(m, limits: RolloutLimits) -> RolloutData:
-    _check(m.schema_version == SCHEMA_VERSION, "schema_version",
-           f"schema_version {m.schema_version}, expected {SCHEMA_VERSION}")
+    _check(m.schema_version in READABLE_VERSIONS, "schema_version",
+           f"schema_version {m.schema_version}, expected one of {READABLE_VERSIONS}")
     # Sizes first: nothing below allocates more than the limits allow.
-    for name in ("run", "actor_id", "scene_id"):
+    for name in ("run", "actor_id", "scene_id", "group_id"):
         _check(len(getattr(m, name)) <= _MAX_NAME_CHARS, "oversized", f"{name} longer than {_MAX_NAME_CHARS}")
     _check(len(m.parse_status) <= _MAX_STATUS_CHARS, "oversized", "parse_status too long")
     _check(max(m.raster_height, m.raster_width) <= limits.max_raster_px, "oversized",
@@ -312,6 +324,9 @@ def _from_proto(m, limits: RolloutLimits) -> RolloutData:
     offroad = _array(m.offroad, "|u1", "offroad", k) != 0
     ego_box = _array(m.ego_box, "<f4", "ego_box", 5)
     agent_boxes = _array(m.agent_boxes, "<f4", "agent_boxes", 5 * m.num_agents).reshape(m.num_agents, 5)
+    ends = _array(m.waypoint_token_ends, "<i4", "waypoint_token_ends", k if m.waypoint_token_ends else 0)
+    _check(ends.size == 0 or (ends.min() >= 0 and ends.max() < t and bool(np.all(np.diff(ends) > 0))),
+           "length_mismatch", "waypoint_token_ends do not rise strictly within the output tokens")
     # Values.
     if limits.vocab_size is not None:
         for name, ids in (("prompt_ids", prompt_ids), ("output_ids", output_ids)):
@@ -328,7 +343,7 @@ def _from_proto(m, limits: RolloutLimits) -> RolloutData:
         sample_logprobs=sample_logprobs, token_rewards=token_rewards, waypoints=waypoints,
         overlap_counts=overlap_counts, offroad=offroad, parse_ok=m.parse_ok, parse_status=m.parse_status,
         ego_box=ego_box, agent_boxes=agent_boxes, reward_terms=dict(m.reward_terms),
-        created_unix_ns=m.created_unix_ns)
+        created_unix_ns=m.created_unix_ns, group_id=m.group_id, waypoint_token_ends=ends)
 
 
 def example_rollout(seed: int = 0, *, run: str = "test", actor_id: str = "actor-0", policy_version: int = 0,
@@ -361,4 +376,5 @@ def example_rollout(seed: int = 0, *, run: str = "test", actor_id: str = "actor-
         output_ids=rng.integers(0, vocab_size, num_tokens), sample_logprobs=-rng.exponential(0.5, num_tokens),
         token_rewards=rewards, waypoints=waypoints, overlap_counts=overlap, offroad=offroad, parse_ok=True,
         ego_box=[0.0, 0.0, 4.8, 2.0, 0.0], agent_boxes=agent_boxes,
-        reward_terms={"overlap": float(-0.5 * overlap.sum()), "offroad": float(-0.5 * offroad.sum())})
+        reward_terms={"overlap": float(-0.5 * overlap.sum()), "offroad": float(-0.5 * offroad.sum())},
+        group_id=f"{actor_id}:{seed // 4}", waypoint_token_ends=ends if np.all(np.diff(ends) > 0) else np.zeros(0))

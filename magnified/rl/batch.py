@@ -19,6 +19,8 @@ class RLBatch:
     actions (B, L) int64 output tokens; mask (B, L) bool up to and including EOS
     rewards (B, L) float32 per-token rewards; behaviour_logprobs (B, L) float32 sampling log-probs
     policy_versions (B,) int64
+    group (B,) int64: rows sampled for one scene share it (a row without a group id is a group of its own)
+    waypoint_ends (B, K) int64 and waypoint_ends_valid (B, K) bool: the token of each waypoint's reward
     """
 
     images: torch.Tensor
@@ -29,6 +31,9 @@ class RLBatch:
     rewards: torch.Tensor
     behaviour_logprobs: torch.Tensor
     policy_versions: torch.Tensor
+    group: torch.Tensor
+    waypoint_ends: torch.Tensor
+    waypoint_ends_valid: torch.Tensor
 
     def to(self, device) -> "RLBatch":
         return RLBatch(**{k: v.to(device) for k, v in self.__dict__.items()})
@@ -51,12 +56,20 @@ def rollouts_to_batch(rollouts: list[RolloutData], pad_id: int) -> RLBatch:
         n = len(r.output_ids)
         actions[i, :n], mask[i, :n] = r.output_ids, True
         rewards[i, :n], blogp[i, :n] = r.token_rewards, r.sample_logprobs
+    k = max([len(r.waypoint_token_ends) for r in rollouts] + [1])
+    ends, ends_ok = np.zeros((b, k), np.int64), np.zeros((b, k), bool)
+    for i, r in enumerate(rollouts):
+        ends[i, :len(r.waypoint_token_ends)], ends_ok[i, :len(r.waypoint_token_ends)] = r.waypoint_token_ends, True
+    names: dict[str, int] = {}
+    group = np.array([names.setdefault(r.group_id or f"row {i}", len(names)) for i, r in enumerate(rollouts)])
     images = np.stack([r.raster for r in rollouts])
     return RLBatch(
         images=torch.from_numpy(images), prompt_ids=torch.from_numpy(prompt), prompt_mask=torch.from_numpy(pmask),
         actions=torch.from_numpy(actions), mask=torch.from_numpy(mask), rewards=torch.from_numpy(rewards),
         behaviour_logprobs=torch.from_numpy(blogp),
         policy_versions=torch.tensor([r.policy_version for r in rollouts], dtype=torch.int64),
+        group=torch.from_numpy(group.astype(np.int64)), waypoint_ends=torch.from_numpy(ends),
+        waypoint_ends_valid=torch.from_numpy(ends_ok),
     )
 
 

@@ -6,6 +6,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from magnified.rl.advantages import group_advantages, group_normalise, informative_fraction
+
 
 @dataclass(frozen=True)
 class RLLoss:
@@ -24,9 +26,10 @@ class RLLoss:
     mean_return: torch.Tensor
     mean_advantage_raw: torch.Tensor
     importance_weight_mean: torch.Tensor
+    informative_groups: float = 0.0  # share of multi-plan groups whose returns differ
 
     def scalars(self) -> dict[str, float]:
-        return {k: float(v.detach()) for k, v in self.__dict__.items()}
+        return {k: float(v.detach()) if isinstance(v, torch.Tensor) else float(v) for k, v in self.__dict__.items()}
 
 
 def rewards_to_go(rewards: torch.Tensor, mask: torch.Tensor, gamma: float) -> torch.Tensor:
@@ -101,6 +104,11 @@ def rl_loss(
     behaviour_logprobs: torch.Tensor | None = None,
     importance_clip: float = 0.0,
     temperature: float = 1.0,
+    baseline: str = "value",
+    advantage_norm: str = "batch",
+    group: torch.Tensor | None = None,
+    waypoint_ends: torch.Tensor | None = None,
+    waypoint_ends_valid: torch.Tensor | None = None,
 ) -> RLLoss:
     """The loss of DESIGN.md.
 
@@ -111,6 +119,8 @@ def rl_loss(
     behaviour_logprobs (B, L): the actor's sampling log-probs, for truncated importance weights
     temperature: rl.temperature; the log-probs, the KL and the importance weights are those of pi / T and
     pi_ref / T, the distributions the actors sample from
+    baseline: value (A = Q - V) | group (leave-one-out per waypoint over each group, magnified.rl.advantages;
+    needs group (B,), waypoint_ends (B, K), waypoint_ends_valid (B, K)); advantage_norm: batch | none | group
     """
     if not temperature > 0:
         raise ValueError(f"temperature must be > 0, not {temperature}")
@@ -120,8 +130,20 @@ def rl_loss(
     logp, logp_all = token_logprobs(logits, actions)  # (B, L), (B, L, V)
 
     returns = rewards_to_go(rewards.float(), mask, gamma)  # (B, L)
-    adv_raw = (returns - values.detach().float()) * maskf  # (B, L)
-    adv = normalise(adv_raw, mask)  # (B, L)
+    if baseline == "group":
+        adv_raw = group_advantages(returns, mask, group, waypoint_ends, waypoint_ends_valid)  # (B, L)
+    elif baseline == "value":
+        adv_raw = (returns - values.detach().float()) * maskf  # (B, L)
+    else:
+        raise ValueError(f"unknown baseline {baseline!r}: use value or group")
+    if advantage_norm == "batch":
+        adv = normalise(adv_raw, mask)  # (B, L)
+    elif advantage_norm == "group":
+        adv = group_normalise(adv_raw, mask, group)  # (B, L)
+    elif advantage_norm == "none":
+        adv = adv_raw
+    else:
+        raise ValueError(f"unknown advantage_norm {advantage_norm!r}: use batch, none or group")
 
     weight = torch.ones_like(logp)
     if importance_clip > 0 and behaviour_logprobs is not None:
@@ -142,4 +164,5 @@ def rl_loss(
         mean_return=((returns[:, 0]).mean()).detach(),
         mean_advantage_raw=((adv_raw.sum() / n)).detach(),
         importance_weight_mean=((weight * maskf).sum() / n).detach(),
+        informative_groups=informative_fraction(returns[:, 0], group) if group is not None else 0.0,
     )

@@ -66,29 +66,36 @@ def boxes_at_t0(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
 
 
 def to_rollout(scene: Scene, plan: PlanResult, scored: ScoredPlan, *, run: str, actor_id: str,
-               policy_version: int, seed: int) -> RolloutData:
+               policy_version: int, seed: int, group_id: str = "") -> RolloutData:
     """The self-contained Rollout record of one scored plan (scene in the ego frame at t0)."""
     ego, agents = boxes_at_t0(scene)
     k = plan.num_parsed
+    ends = np.asarray(plan.alignment.waypoint_token[:k], np.int64)
+    if ends.size and (np.any(np.diff(ends) <= 0) or ends.max() >= len(plan.tokens) or ends.min() < 0):
+        ends = np.zeros(0, np.int64)  # no usable spans: the group baseline falls back to whole plans
     return RolloutData(
         run=run, actor_id=actor_id, policy_version=int(policy_version), scene_id=scene.scenario_id,
         time_index=scene.current_time_index, seed=int(seed), raster=plan.raster, prompt_ids=plan.prompt_ids,
         output_ids=plan.tokens, sample_logprobs=plan.logprobs, token_rewards=scored.token_rewards,
         waypoints=plan.xy[:k], overlap_counts=scored.overlap, offroad=scored.offroad, parse_ok=plan.parse_ok,
         parse_status=plan.decoded.status, ego_box=ego, agent_boxes=agents, reward_terms=scored.terms,
+        group_id=group_id, waypoint_token_ends=ends,
     )
 
 
 def collect_rollouts(planner, reward: Reward, scenes: list[Scene], *, samples_per_scene: int, run: str,
-                     actor_id: str, policy_version: int, seed: int, generator=None) -> list[RolloutData]:
+                     actor_id: str, policy_version: int, seed: int, generator=None,
+                     batch_index: int = 0) -> list[RolloutData]:
     """Sample `samples_per_scene` plans per scene with the planner's sampling temperature and score them.
 
     The one sampling-and-scoring path, shared by the actor processes and the learner's serial mode.
-    Scenes may be in any frame; each is moved to its SDC's ego frame at t0 first.
+    Scenes may be in any frame; each is moved to its SDC's ego frame at t0 first. The plans of one scene
+    share the group id "<actor_id>:<batch_index>:<scene's position>" (the caller counts its batches).
     """
-
     egos = [with_route(s).in_ego_frame() for s in scenes]
     egos = [s for s in egos for _ in range(samples_per_scene)]
     plans = planner.plan(egos, greedy=False, temperature=planner.cfg.rl.temperature, generator=generator)
     return [to_rollout(s, p, score_plan(s, p, planner.cfg, reward), run=run, actor_id=actor_id,
-                       policy_version=policy_version, seed=seed) for s, p in zip(egos, plans)]
+                       policy_version=policy_version, seed=seed,
+                       group_id=f"{actor_id}:{batch_index}:{i // samples_per_scene}")
+            for i, (s, p) in enumerate(zip(egos, plans))]

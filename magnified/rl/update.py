@@ -64,7 +64,9 @@ class RLFTLearner:
         loss = rl_loss(out.logits, ref_out.logits, values, batch.actions, batch.rewards, batch.mask,
                        alpha=cfg.rl.alpha, gamma=cfg.rl.gamma, value_coef=cfg.rl.value_coef,
                        kl_estimator=cfg.rl.kl_estimator, behaviour_logprobs=batch.behaviour_logprobs,
-                       importance_clip=cfg.rl.importance_clip, temperature=cfg.rl.temperature)
+                       importance_clip=cfg.rl.importance_clip, temperature=cfg.rl.temperature,
+                       baseline=cfg.rl.baseline, advantage_norm=cfg.rl.advantage_norm, group=batch.group,
+                       waypoint_ends=batch.waypoint_ends, waypoint_ends_valid=batch.waypoint_ends_valid)
         t3 = time.perf_counter()
         self.optimizer.zero_grad(set_to_none=True)
         loss.total.backward()

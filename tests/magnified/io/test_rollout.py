@@ -158,3 +158,25 @@ def test_mutated_payloads_never_raise(flips, cut):
     for r in decoded:
         r.validate()
         assert np.isfinite(r.token_rewards).all() and (r.output_ids < VOCAB).all()
+
+
+def test_schema_2_carries_the_group_and_the_waypoint_spans_and_schema_1_still_reads():
+    from magnified.io.rollout import READABLE_VERSIONS, SCHEMA_VERSION, RolloutData, RolloutLimits, RolloutRejected
+
+    r = example_rollout(5)
+    assert SCHEMA_VERSION == 2 and r.group_id and len(r.waypoint_token_ends) == r.num_waypoints
+    back = RolloutData.from_proto(r.to_proto(), RolloutLimits())
+    assert back.equals(r) and back.group_id == r.group_id
+    old = r.to_proto()  # as a schema-1 writer sent it: no group, no spans
+    old.schema_version, old.group_id, old.waypoint_token_ends = 1, "", b""
+    read = RolloutData.from_proto(old, RolloutLimits())
+    assert 1 in READABLE_VERSIONS and read.group_id == "" and read.waypoint_token_ends.shape == (0,)
+    bad = r.to_proto()
+    bad.waypoint_token_ends = np.asarray(r.waypoint_token_ends[::-1], "<i4").tobytes()  # falling
+    with pytest.raises(RolloutRejected) as e:
+        RolloutData.from_proto(bad, RolloutLimits())
+    assert e.value.reason == "length_mismatch"
+    future = r.to_proto()
+    future.schema_version = 3
+    with pytest.raises(RolloutRejected):
+        RolloutData.from_proto(future, RolloutLimits())
