@@ -102,7 +102,7 @@ def divergence_plot(rows: dict[str, dict], path: Path) -> None:
 
 DEMO_LABELS = {"constant_velocity": "constant velocity", "sft": "SFT", "rlft": "RLFT",
                "control": "RLFT, shuffled reward (control)"}
-# (what, base, other): each judged paired on the same scenes; the control is the fairer null (DESIGN.md, Claims)
+# (what, base, other): each judged paired on the same scenes; the control is the fairer null (docs/design.md, Claims)
 DEMO_CLAIMS = (("RLFT vs SFT", "sft", "rlft"), ("RLFT vs the shuffled-reward control", "control", "rlft"),
                ("the control vs SFT", "sft", "control"))
 

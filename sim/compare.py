@@ -21,7 +21,7 @@ SAMPLES = "samples"  # a per_scene line's optional means over K sampled plans
 SAMPLES_SECTION = "samples_open_loop"  # its section in the comparison
 TITLES = {"open_loop": "open loop", "closed_loop": "closed loop", SAMPLES_SECTION: "sampled plans, open loop"}
 
-# DESIGN.md, "Claims": judged on the open-loop records.
+# docs/design.md, "Claims": judged on the open-loop records.
 VERDICT_SECTION = "open_loop"
 VERDICT_RATES = ("overlap_rate", "offroad_rate")  # each must fall ...
 VERDICT_MAX_P = 0.05  # ... with McNemar p below this
@@ -190,7 +190,7 @@ def compare_lines(base: str, other: str, b_lines: list[dict], o_lines: list[dict
 
 
 def verdict_checks(comparison) -> dict[str, bool]:
-    """Each claim of DESIGN.md's "Claims", on a Comparison or a loaded compare.json: key -> whether it holds."""
+    """Each claim of docs/design.md's "Claims", on a Comparison or a loaded compare.json: key -> whether it holds."""
     d = dataclasses.asdict(comparison) if isinstance(comparison, Comparison) else comparison
     rates = d.get("rates", {}).get(VERDICT_SECTION, {})
     checks = {}

@@ -1,4 +1,4 @@
-"""The model's text prompt for a scene: the paper's format (DESIGN.md) and a compact CPU variant."""
+"""The model's text prompt for a scene: the paper's format (docs/design.md) and a compact CPU variant."""
 from __future__ import annotations
 
 from dataclasses import dataclass

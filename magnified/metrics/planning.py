@@ -18,7 +18,7 @@ METRIC_KEYS = (
     "ade_3s", "ade_5s", "ade_8s", "fde_3s", "fde_5s", "fde_8s",
     "overlap_rate", "overlap_count", "offroad_rate", "route_progress",
     "kinematic_infeasibility_rate", "parse_failure_rate",
-)  # DESIGN.md's M, the keys of metrics.json's open_loop / closed_loop
+)  # docs/design.md's M, the keys of metrics.json's open_loop / closed_loop
 HORIZONS_S = (3, 5, 8)  # [s] ADE/FDE horizons
 OFFROAD_EPS_M = 1e-9  # [m] a corner must be farther than this outside an edge to be off-road
 MIN_LOG_PROGRESS_M = 1.0  # [m] route progress is only defined when the log moves this far
@@ -319,7 +319,7 @@ def scene_metrics(scene: Scene, plan_10hz: np.ndarray, plan_valid: np.ndarray | 
 
 
 def aggregate(per_scene: Iterable[Mapping] | Mapping[str, np.ndarray]) -> dict:
-    """DESIGN.md's M from per-scene records: each METRIC_KEYS name -> mean over scenes where it is
+    """docs/design.md's M from per-scene records: each METRIC_KEYS name -> mean over scenes where it is
     valid (None where no scene is). Accepts a list of metric_record dicts, or a dict of (n,) arrays
     holding `<name>` and `<name>_valid` columns."""
     if isinstance(per_scene, Mapping):

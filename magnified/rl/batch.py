@@ -74,7 +74,7 @@ def rollouts_to_batch(rollouts: list[RolloutData], pad_id: int) -> RLBatch:
 
 
 def rl_lr(step: int, cfg: Config) -> float:
-    """Linear warm-up over the first warmup_frac of the steps, then constant (DESIGN.md)."""
+    """Linear warm-up over the first warmup_frac of the steps, then constant (docs/design.md)."""
     warm = max(1, int(round(cfg.rl.warmup_frac * cfg.rl.steps)))
     return cfg.rl.lr_peak * min(1.0, (step + 1) / warm)
 

@@ -110,7 +110,7 @@ def rl_loss(
     waypoint_ends: torch.Tensor | None = None,
     waypoint_ends_valid: torch.Tensor | None = None,
 ) -> RLLoss:
-    """The loss of DESIGN.md.
+    """The loss of docs/design.md.
 
     logits, ref_logits (B, L, V): policy and frozen reference at each output position
     values (B, L): V(s_t) from the value head; actions (B, L) int64: the sampled tokens

@@ -1,4 +1,4 @@
-"""The SDC route: its logged future projected onto the nearest lane-centre points (DESIGN.md)."""
+"""The SDC route: its logged future projected onto the nearest lane-centre points (docs/design.md)."""
 from __future__ import annotations
 
 import dataclasses

@@ -12,7 +12,7 @@ from sim.eval.results import SceneResult, Summary
 
 
 def metrics_json(summary: Summary, config: dict, num_scenes: int) -> dict:
-    """DESIGN.md's metrics.json object."""
+    """docs/design.md's metrics.json object."""
     return {"config": config, "num_scenes": int(num_scenes), "open_loop": summary.open_loop,
             "closed_loop": summary.closed_loop, "compounding": summary.compounding}
 

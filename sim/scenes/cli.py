@@ -15,7 +15,7 @@ from magnified.inputs.prompt import build_prompt
 
 
 def summarize(scene: Scene) -> dict:
-    """The `info --json` object of one scene (DESIGN.md)."""
+    """The `info --json` object of one scene (docs/design.md)."""
     return {"scenario_id": scene.scenario_id, "num_tracks": scene.tracks.num_objects,
             "num_map_features": len(scene.roadgraph.features), "sdc_track_index": scene.sdc_index,
             "num_steps": scene.num_steps, "current_time_index": scene.current_time_index}
