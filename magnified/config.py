@@ -3,72 +3,105 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import tomllib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from magnified.errors import MagnifiedError
+
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "default.toml"
 
 
-class ConfigError(ValueError):
+class ConfigError(MagnifiedError, ValueError):
     """A config file or override names an unknown key or holds a bad value."""
 
 
-def _f(default: Any, help: str, **kw: Any) -> Any:
-    """A dataclass field with a help string (shown by `describe`)."""
+def _f(default: Any, help: str, *, ge: float | None = None, gt: float | None = None, le: float | None = None,
+       lt: float | None = None, choices: tuple[str, ...] | None = None) -> Any:
+    """A dataclass field with a help string (shown by `describe`) and its allowed range or choices, which
+    every section checks when it is made (`Section.__post_init__`)."""
+    meta = {"help": help, "range": (ge, gt, le, lt), "choices": choices}
     if isinstance(default, (list, dict)):
-        return field(default_factory=lambda d=default: type(d)(d), metadata={"help": help}, **kw)
-    return field(default=default, metadata={"help": help}, **kw)
+        return field(default_factory=lambda d=default: type(d)(d), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def _range_text(ge: float | None, gt: float | None, le: float | None, lt: float | None) -> str:
+    parts = [f">= {ge}" if ge is not None else "", f"> {gt}" if gt is not None else "",
+             f"<= {le}" if le is not None else "", f"< {lt}" if lt is not None else ""]
+    return " and ".join(p for p in parts if p)
+
+
+class Section:
+    """A config section: on construction every field is checked against its range or choices; floats must be
+    finite. Subclasses with cross-field rules add them in `check`."""
+
+    def __post_init__(self) -> None:
+        section = SECTION_NAMES.get(type(self).__name__, type(self).__name__)
+        for f in dataclasses.fields(self):
+            value, name = getattr(self, f.name), f"{section}.{f.name}"
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ConfigError(f"{name} must be a finite number, not {value}")
+            choices = f.metadata.get("choices")
+            if choices is not None and value not in choices:
+                raise ConfigError(f"{name} must be {' | '.join(choices)}, not {value!r}")
+            ge, gt, le, lt = f.metadata.get("range", (None,) * 4)
+            if isinstance(value, (int, float)) and not isinstance(value, bool) and not (
+                    (ge is None or value >= ge) and (gt is None or value > gt)
+                    and (le is None or value <= le) and (lt is None or value < lt)):
+                raise ConfigError(f"{name} must be {_range_text(ge, gt, le, lt)}, not {value}")
+        self.check()
+
+    def check(self) -> None:
+        """Rules across fields (none by default)."""
 
 
 @dataclass(frozen=True)
-class DataConfig:
-    source: str = _f("synthetic", "scene source: synthetic | womd | highway")
+class DataConfig(Section):
+    source: str = _f("synthetic", "scene source: synthetic | womd | highway", choices=("synthetic", "womd", "highway"))
     train_glob: str = _f("data/synthetic/train/*", "glob of training scene shards")
     eval_glob: str = _f("data/synthetic/eval/*", "glob of evaluation scene shards")
     train_dir: str = _f("data/synthetic/train", "where make_scenes writes the train split")
     eval_dir: str = _f("data/synthetic/eval", "where make_scenes writes the eval split")
-    num_train_scenes: int = _f(2000, "scenes make_scenes writes to the train split")
-    num_eval_scenes: int = _f(2000, "scenes make_scenes writes to the eval split")
-    scenes_per_shard: int = _f(250, "scenes per TFRecord shard")
-    seed: int = _f(0, "generator seed (the eval split uses seed + 1_000_003)")
+    num_train_scenes: int = _f(2000, "scenes make_scenes writes to the train split", ge=1)
+    num_eval_scenes: int = _f(2000, "scenes make_scenes writes to the eval split", ge=1)
+    scenes_per_shard: int = _f(250, "scenes per TFRecord shard", ge=1)
+    seed: int = _f(0, "generator seed (the eval split uses seed + 1_000_003)", ge=0)
     highway_env: str = _f("highway-v0", "highway-env id when source = highway")
     skip_bad_records: bool = _f(False, "skip and count corrupt TFRecord records instead of failing")
 
-    def __post_init__(self) -> None:
-        if self.source not in ("synthetic", "womd", "highway"):
-            raise ConfigError(f"data.source must be synthetic, womd or highway, not {self.source!r}")
-
 
 @dataclass(frozen=True)
-class RasterConfig:
-    raster_px: int = _f(128, "raster side length [px]")
-    meters_per_px: float = _f(0.5, "raster resolution [m/px]")
-    history_steps: int = _f(10, "past steps drawn as trails (1 s at 10 Hz)")
-    ego_forward_fraction: float = _f(0.5, "ego position from the top as a fraction of the height (0.5 = centre)")
+class RasterConfig(Section):
+    raster_px: int = _f(128, "raster side length [px]", ge=8)
+    meters_per_px: float = _f(0.5, "raster resolution [m/px]", gt=0)
+    history_steps: int = _f(10, "past steps drawn as trails (1 s at 10 Hz)", ge=0)
+    ego_forward_fraction: float = _f(0.5, "ego position from the top as a fraction of the height (0.5 = centre)",
+                                     ge=0, le=1)
     blackout: bool = _f(False, "replace every raster by zeros (the paper's blackout-image ablation)")
 
 
 @dataclass(frozen=True)
-class PromptConfig:
+class PromptConfig(Section):
     style: str = _f("compact", "paper: the paper's full prompt; compact: thinned content for CPU")
     use_route: bool = _f(True, "include the route; false replaces it by a high-level command")
-    num_route_points: int = _f(10, "route points in the prompt")
-    route_interval: int = _f(8, "route point stride along the projected route [points]")
-    num_past_points: int = _f(5, "past positions/velocities/accelerations in the prompt")
-    past_stride: int = _f(2, "stride between past points [steps at 10 Hz]")
-    num_agents: int = _f(4, "nearest valid agents whose current location is listed")
+    num_route_points: int = _f(10, "route points in the prompt", ge=0)
+    route_interval: int = _f(8, "route point stride along the projected route [points]", ge=1)
+    num_past_points: int = _f(5, "past positions/velocities/accelerations in the prompt", ge=0)
+    past_stride: int = _f(2, "stride between past points [steps at 10 Hz]", ge=1)
+    num_agents: int = _f(4, "nearest valid agents whose current location is listed", ge=0)
 
 
 @dataclass(frozen=True)
-class TrajectoryConfig:
-    num_waypoints: int = _f(16, "waypoints the model writes")
-    output_hz: float = _f(2.0, "rate of the written waypoints [Hz]")
-    sim_hz: float = _f(10.0, "rate used for metrics and dynamics [Hz]")
+class TrajectoryConfig(Section):
+    num_waypoints: int = _f(16, "waypoints the model writes", ge=1)
+    output_hz: float = _f(2.0, "rate of the written waypoints [Hz]", gt=0)
+    sim_hz: float = _f(10.0, "rate used for metrics and dynamics [Hz]", gt=0)
     max_speed_mps: float = _f(60.0, "a written waypoint farther than this speed allows from the one before "
-                                    "(the first: from the ego) ends the plan as implausible [m/s]; 0 = off")
+                                    "(the first: from the ego) ends the plan as implausible [m/s]; 0 = off", ge=0)
 
     @property
     def horizon_s(self) -> float:
@@ -76,24 +109,25 @@ class TrajectoryConfig:
 
 
 @dataclass(frozen=True)
-class TokenizerConfig:
+class TokenizerConfig(Section):
     kind: str = _f("builtin", "builtin (number-aware vocabulary) | hf (a Hugging Face fast tokenizer)")
     hf_path: str = _f("", "directory of a saved Hugging Face tokenizer when kind = hf")
 
 
 @dataclass(frozen=True)
-class ModelConfig:
-    backend: str = _f("builtin", "builtin (small PaLI-style model) | hf (Hugging Face vision-language model)")
-    d_model: int = _f(128, "transformer width")
-    n_heads: int = _f(4, "attention heads")
-    enc_layers: int = _f(3, "encoder layers over [image tokens; prompt tokens]")
-    dec_layers: int = _f(3, "decoder layers")
-    vit_layers: int = _f(2, "ViT layers over image patches")
-    patch_px: int = _f(32, "ViT patch side [px]")
-    mlp_ratio: int = _f(4, "MLP hidden width as a multiple of d_model")
-    dropout: float = _f(0.0, "dropout probability")
-    max_prompt_tokens: int = _f(320, "prompt tokens kept (truncated beyond)")
-    max_output_tokens: int = _f(120, "maximum generated tokens, EOS included")
+class ModelConfig(Section):
+    backend: str = _f("builtin", "builtin (small PaLI-style model) | hf (Hugging Face vision-language model); "
+                                 "a registered backend's name (magnified.policy.registry.BACKENDS)")
+    d_model: int = _f(128, "transformer width", ge=1)
+    n_heads: int = _f(4, "attention heads", ge=1)
+    enc_layers: int = _f(3, "encoder layers over [image tokens; prompt tokens]", ge=1)
+    dec_layers: int = _f(3, "decoder layers", ge=1)
+    vit_layers: int = _f(2, "ViT layers over image patches", ge=0)
+    patch_px: int = _f(32, "ViT patch side [px]", ge=1)
+    mlp_ratio: int = _f(4, "MLP hidden width as a multiple of d_model", ge=1)
+    dropout: float = _f(0.0, "dropout probability", ge=0, lt=1)
+    max_prompt_tokens: int = _f(320, "prompt tokens kept (truncated beyond)", ge=1)
+    max_output_tokens: int = _f(120, "maximum generated tokens, EOS included", ge=1)
     hf_model_path: str = _f("", "local directory of a Hugging Face model when backend = hf")
     grammar_constrained: bool = _f(True, "builtin backend: when decoding, mask the tokens that cannot continue a "
                                          "well-formed plan of trajectory.num_waypoints waypoints within "
@@ -101,91 +135,83 @@ class ModelConfig:
 
 
 @dataclass(frozen=True)
-class SFTConfig:
-    steps: int = _f(1500, "training steps")
-    batch_size: int = _f(32, "scenes per step")
-    lr_peak: float = _f(2e-3, "peak learning rate after warm-up")
-    warmup_steps: int = _f(150, "linear warm-up steps")
-    decay_scale_steps: int = _f(150, "inverse-sqrt decay: lr = peak * sqrt(scale / step) after warm-up")
-    weight_decay: float = _f(0.01, "AdamW weight decay")
-    grad_clip: float = _f(1.0, "gradient-norm clip")
-    eval_every: int = _f(500, "steps between open-loop evaluations")
-    eval_scenes: int = _f(64, "held-out scenes per periodic evaluation")
-    ckpt_every: int = _f(500, "steps between checkpoints")
-    num_workers: int = _f(0, "data-loading worker processes (0 = in the training process)")
-    ema_decay: float = _f(0.995, "exponential moving average of the weights that SFT evaluates and saves; 0 = off")
-    time_index_jitter: int = _f(0, "random shift of the current time index for augmentation [steps]")
-    cache_mb: int = _f(1024, "without jitter, each loader worker keeps made examples up to this size [MiB]; 0 = off")
-    seed: int = _f(0, "training seed")
+class SFTConfig(Section):
+    steps: int = _f(1500, "training steps", ge=1)
+    batch_size: int = _f(32, "scenes per step", ge=1)
+    lr_peak: float = _f(2e-3, "peak learning rate after warm-up", gt=0)
+    warmup_steps: int = _f(150, "linear warm-up steps", ge=0)
+    decay_scale_steps: int = _f(150, "inverse-sqrt decay: lr = peak * sqrt(scale / step) after warm-up", ge=1)
+    weight_decay: float = _f(0.01, "AdamW weight decay", ge=0)
+    grad_clip: float = _f(1.0, "gradient-norm clip", gt=0)
+    eval_every: int = _f(500, "steps between open-loop evaluations (0 = none)", ge=0)
+    eval_scenes: int = _f(64, "held-out scenes per periodic evaluation", ge=0)
+    ckpt_every: int = _f(500, "steps between checkpoints", ge=1)
+    num_workers: int = _f(0, "data-loading worker processes (0 = in the training process)", ge=0)
+    ema_decay: float = _f(0.995, "exponential moving average of the weights that SFT evaluates and saves; 0 = off",
+                          ge=0, lt=1)
+    time_index_jitter: int = _f(0, "random shift of the current time index for augmentation [steps]", ge=0)
+    cache_mb: int = _f(1024, "without jitter, each loader worker keeps made examples up to this size [MiB]; 0 = off",
+                       ge=0)
+    seed: int = _f(0, "training seed", ge=0)
 
 
 @dataclass(frozen=True)
-class RewardConfig:
-    w_o: float = _f(0.5, "off-road weight: r_t = -(1-w_o) c_t - w_o I_t")
-    level: str = _f("token", "token: each waypoint's reward on its token; sequence: sum on the last token")
-    parse_failure_penalty: float = _f(1.0, "penalty per unwritten waypoint (at least one), on the token where parsing failed")
-    comfort: float = _f(0.0, "weight of the jerk comfort term (off by default)")
-    progress: float = _f(0.0, "weight of the route-progress term (off by default)")
-    infeasibility: float = _f(0.0, "weight of the kinematic-infeasibility term (off by default)")
-    scale: float = _f(1.0, "multiplies every reward and penalty; 0 is the no-reward control (the same update, no signal)")
+class RewardConfig(Section):
+    w_o: float = _f(0.5, "off-road weight: r_t = -(1-w_o) c_t - w_o I_t", ge=0, le=1)
+    level: str = _f("token", "token: each waypoint's reward on its token; sequence: sum on the last token",
+                    choices=("token", "sequence"))
+    parse_failure_penalty: float = _f(1.0, "penalty per unwritten waypoint (at least one), on the token where "
+                                           "parsing failed", ge=0)
+    comfort: float = _f(0.0, "weight of the jerk comfort term (off by default)", ge=0)
+    progress: float = _f(0.0, "weight of the route-progress term (off by default)", ge=0)
+    infeasibility: float = _f(0.0, "weight of the kinematic-infeasibility term (off by default)", ge=0)
+    scale: float = _f(1.0, "multiplies every reward and penalty; 0 is the no-reward control (the same update, no "
+                           "signal)", ge=0)
     shuffle: bool = _f(False, "the shuffled-reward control: the learner permutes each batch's per-plan token rewards "
                               "across its plans (same scale and baseline, no link between a plan and its reward)")
 
-    def __post_init__(self) -> None:
-        if not 0.0 <= self.w_o <= 1.0:
-            raise ConfigError(f"reward.w_o must be in [0, 1], not {self.w_o}")
-        if self.level not in ("token", "sequence"):
-            raise ConfigError(f"reward.level must be token or sequence, not {self.level!r}")
-        if not self.scale >= 0.0:
-            raise ConfigError(f"reward.scale must be >= 0, not {self.scale}")
-
 
 @dataclass(frozen=True)
-class RLConfig:
-    steps: int = _f(40, "learner steps")
-    batch_size: int = _f(64, "rollouts per learner step")
-    lr_peak: float = _f(8e-5, "peak learning rate")
-    warmup_frac: float = _f(0.2, "share of steps with linear warm-up, then constant")
-    gamma: float = _f(1.0, "per-token discount of the reward-to-go (1: a waypoint's cost reaches every token before it)")
-    alpha: float = _f(0.7, "KL weight: (1-alpha) pg + alpha KL")
-    value_coef: float = _f(0.5, "value-loss coefficient c_v")
-    value_lr: float = _f(1e-3, "learning rate of the value head, constant from the first step; 0 = the policy's")
-    kl_estimator: str = _f("exact", "exact (full vocabulary) | k1 | k3")
-    temperature: float = _f(1.0, "sampling temperature of the actors; the learner's log-probs, KL and importance weights use it too")
-    importance_clip: float = _f(0.0, "truncate importance weights pi/mu at this value; 0 disables them")
+class RLConfig(Section):
+    steps: int = _f(40, "learner steps", ge=1)
+    batch_size: int = _f(64, "rollouts per learner step", ge=1)
+    lr_peak: float = _f(8e-5, "peak learning rate", ge=0)
+    warmup_frac: float = _f(0.2, "share of steps with linear warm-up, then constant", ge=0, le=1)
+    gamma: float = _f(1.0, "per-token discount of the reward-to-go (1: a waypoint's cost reaches every token before "
+                           "it)", ge=0, le=1)
+    alpha: float = _f(0.7, "KL weight: (1-alpha) pg + alpha KL", ge=0, le=1)
+    value_coef: float = _f(0.5, "value-loss coefficient c_v", ge=0)
+    value_lr: float = _f(1e-3, "learning rate of the value head, constant from the first step; 0 = the policy's", ge=0)
+    kl_estimator: str = _f("exact", "exact (full vocabulary) | k1 | k3", choices=("exact", "k1", "k3"))
+    temperature: float = _f(1.0, "sampling temperature of the actors; the learner's log-probs, KL and importance "
+                                 "weights use it too", gt=0)
+    importance_clip: float = _f(0.0, "truncate importance weights pi/mu at this value; 0 disables them", ge=0)
     baseline: str = _f("value", "advantage baseline: value (the learned V(s_t), the paper's) | group (leave-one-out "
-                                "over the plans of one scene, per waypoint)")
+                                "over the plans of one scene, per waypoint)", choices=("value", "group"))
     advantage_norm: str = _f("batch", "advantage normalisation: batch (whiten over the batch's tokens, the paper's) | "
-                                      "none | group (divide by each group's std; needs baseline = group)")
-    grad_clip: float = _f(1.0, "gradient-norm clip")
-    max_policy_lag: int = _f(4, "drop rollouts more than this many versions old")
-    sync_every: int = _f(1, "publish weights every N steps")
-    ckpt_every: int = _f(40, "steps between checkpoints")
-    queue_size: int = _f(256, "bounded intake queue [rollouts]")
-    min_actors: int = _f(1, "live actors the learner waits for before its first step")
-    seed: int = _f(0, "learner seed")
+                                      "none | group (divide by each group's std; needs baseline = group)",
+                             choices=("batch", "none", "group"))
+    grad_clip: float = _f(1.0, "gradient-norm clip", gt=0)
+    max_policy_lag: int = _f(4, "drop rollouts more than this many versions old", ge=0)
+    sync_every: int = _f(1, "publish weights every N steps", ge=1)
+    ckpt_every: int = _f(40, "steps between checkpoints", ge=1)
+    queue_size: int = _f(256, "bounded intake queue [rollouts]", ge=1)
+    min_actors: int = _f(1, "live actors the learner waits for before its first step", ge=0)
+    seed: int = _f(0, "learner seed", ge=0)
 
-    def __post_init__(self) -> None:
-        if self.kl_estimator not in ("exact", "k1", "k3"):
-            raise ConfigError(f"rl.kl_estimator must be exact, k1 or k3, not {self.kl_estimator!r}")
-        if not self.temperature > 0:
-            raise ConfigError(f"rl.temperature must be > 0, not {self.temperature}")
-        if self.baseline not in ("value", "group"):
-            raise ConfigError(f"rl.baseline must be value or group, not {self.baseline!r}")
-        if self.advantage_norm not in ("batch", "none", "group"):
-            raise ConfigError(f"rl.advantage_norm must be batch, none or group, not {self.advantage_norm!r}")
+    def check(self) -> None:
         if self.advantage_norm == "group" and self.baseline != "group":
             raise ConfigError("rl.advantage_norm = group needs rl.baseline = group")
 
 
 @dataclass(frozen=True)
-class TransportConfig:
+class TransportConfig(Section):
     run: str = _f("", "run name R in magnified/R/...; empty: the basename of the learner's --out")
-    mode: str = _f("peer", "zenoh session mode: peer | client | router")
+    mode: str = _f("peer", "zenoh session mode: peer | client | router", choices=("peer", "client", "router"))
     listen: list = _f(["tcp/127.0.0.1:7447"], "endpoints the learner listens on")
     connect: list = _f(["tcp/127.0.0.1:7447"], "endpoints actors connect to")
     multicast_scouting: bool = _f(False, "enable zenoh multicast scouting")
-    max_message_mb: int = _f(1024, "largest message accepted [MiB]")
+    max_message_mb: int = _f(1024, "largest message accepted [MiB]", ge=1)
     tls_root_ca: str = _f("", "TLS root CA certificate (PEM); enables tls/ endpoints")
     tls_cert: str = _f("", "TLS certificate of this process (PEM)")
     tls_key: str = _f("", "TLS private key of this process (PEM)")
@@ -198,26 +224,32 @@ class TransportConfig:
 
 
 @dataclass(frozen=True)
-class ActorConfig:
-    num_actors: int = _f(2, "actor processes started by python -m actors")
-    scenes_per_batch: int = _f(8, "scenes sampled per actor iteration")
-    samples_per_scene: int = _f(2, "plans sampled per scene")
-    seed: int = _f(0, "base seed; actor i uses seed + i")
-    connect_timeout_s: float = _f(120.0, "give up waiting for the learner after this long [s]")
+class ActorConfig(Section):
+    num_actors: int = _f(2, "actor processes started by python -m actors", ge=1)
+    scenes_per_batch: int = _f(8, "scenes sampled per actor iteration", ge=1)
+    samples_per_scene: int = _f(2, "plans sampled per scene", ge=1)
+    seed: int = _f(0, "base seed; actor i uses seed + i", ge=0)
+    connect_timeout_s: float = _f(120.0, "give up waiting for the learner after this long [s]", gt=0)
 
 
 @dataclass(frozen=True)
-class EvalConfig:
-    replan_every: int = _f(10, "closed-loop re-planning period K [steps at 10 Hz]")
-    agents: str = _f("log", "other agents: log | idm")
-    dynamics: str = _f("waypoint", "ego dynamics: waypoint | bicycle")
-    num_scenes: int = _f(500, "eval scenes (0 = all)")
-    batch_size: int = _f(64, "scenes planned per policy call")
-    workers: int = _f(1, "simulation worker processes")
-    seed: int = _f(0, "evaluation seed")
-    samples: int = _f(0, "also score this many plans per scene sampled at rl.temperature, open loop (0 = none)")
+class EvalConfig(Section):
+    replan_every: int = _f(10, "closed-loop re-planning period K [steps at 10 Hz]", ge=1)
+    agents: str = _f("log", "other agents: log | idm", choices=("log", "idm"))
+    dynamics: str = _f("waypoint", "ego dynamics: waypoint | bicycle", choices=("waypoint", "bicycle"))
+    num_scenes: int = _f(500, "eval scenes (0 = all)", ge=0)
+    batch_size: int = _f(64, "scenes planned per policy call", ge=1)
+    workers: int = _f(1, "simulation worker processes", ge=1)
+    seed: int = _f(0, "evaluation seed", ge=0)
+    samples: int = _f(0, "also score this many plans per scene sampled at rl.temperature, open loop (0 = none)", ge=0)
     greedy: bool = _f(True, "decode greedily (false: sample at rl.temperature)")
     median: bool = _f(True, "greedy decoding picks each number at the weighted median of its values, not at its mode (built-in backend, with the grammar)")
+
+
+SECTION_NAMES = {"DataConfig": "data", "RasterConfig": "raster", "PromptConfig": "prompt",
+                 "TrajectoryConfig": "trajectory", "TokenizerConfig": "tokenizer", "ModelConfig": "model",
+                 "SFTConfig": "sft", "RewardConfig": "reward", "RLConfig": "rl", "TransportConfig": "transport",
+                 "ActorConfig": "actor", "EvalConfig": "eval"}
 
 
 @dataclass(frozen=True)

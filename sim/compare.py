@@ -12,6 +12,7 @@ import numpy as np
 
 from sim.eval.paired import (MEAN_METHOD, MIN_RESAMPLES, RATE_METHOD, MeanComparison, RateComparison, paired_mean,
                              paired_rate)
+from magnified.errors import MagnifiedError
 
 RATE_KEYS = ("overlap_rate", "offroad_rate", "parse_failure_rate", "kinematic_infeasibility_rate")  # 0/1 per scene
 CONTINUOUS_KEYS = ("ade_3s", "ade_5s", "ade_8s", "fde_3s", "fde_5s", "fde_8s", "overlap_count", "route_progress")
@@ -30,7 +31,7 @@ VERDICT_MAX_ADE_RELATIVE = 0.10  # upper end of ADE@8s's relative-change interva
 HOLDS, NOT_SHOWN = "holds", "not shown"
 
 
-class CompareError(ValueError):
+class CompareError(MagnifiedError, ValueError):
     """Bad input; the message reads `<what>, <where>`."""
 
 

@@ -10,12 +10,13 @@ from magnified.types.route import with_route
 from magnified.types.scene import Route, Scene, Tracks
 from magnified.types.roadgraph import TrafficLights
 from sim.agents import AGENT_MODELS, IDMState, idm_init, idm_step, log_replay
+from magnified.errors import MagnifiedError
 
 SIM_HZ = 10.0  # [Hz] simulation rate (WOMD's log rate)
 HORIZON_STEPS = 80  # steps simulated after the start (8 s at 10 Hz)
 
 
-class SimulationError(ValueError):
+class SimulationError(MagnifiedError, ValueError):
     """The simulator was asked for something its state cannot do (stepping past the end, bad actions)."""
 
 

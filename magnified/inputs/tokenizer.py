@@ -10,6 +10,7 @@ import numpy as np
 
 from magnified.config import TokenizerConfig
 from magnified.inputs.prompt import PHRASES
+from magnified.errors import MagnifiedError
 
 TOKENIZER_FILE = "tokenizer.json"
 BUILTIN_FORMAT = "magnified-builtin-tokenizer"
@@ -19,7 +20,7 @@ MAX_INT_PIECE = 99  # [-99, 99] integer parts are single tokens
 MAX_COMMA_INT_PIECE = 29  # ", -29" .. ", 29": the y of a waypoint, with its comma, is one token
 
 
-class TokenizerError(ValueError):
+class TokenizerError(MagnifiedError, ValueError):
     """A tokenizer file is missing, unreadable or inconsistent."""
 
 

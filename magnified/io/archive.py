@@ -18,6 +18,7 @@ from mcap.writer import CompressionType, Writer
 
 from magnified.io.foxglove import bev_image, descriptor_set, foxglove_messages, plan_scene
 from magnified.io.rollout import RolloutData, RolloutLimits, RolloutRejected, messages
+from magnified.errors import MagnifiedError
 
 
 log = logging.getLogger(__name__)
@@ -27,7 +28,7 @@ FILE_PATTERN = re.compile(r"^rollouts-(\d{4,})\.mcap(\.part)?$")
 _ARCHIVE_LIMITS = RolloutLimits(vocab_size=None)  # the writer's own data: the vocabulary is unknown here
 
 
-class ArchiveError(RuntimeError):
+class ArchiveError(MagnifiedError, RuntimeError):
     """An archive file cannot be written or read; the message names the file."""
 
 

@@ -2,11 +2,13 @@
 from __future__ import annotations
 
 import errno
+import hashlib
 import json
 import os
 import random
 import re
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -16,13 +18,15 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from magnified.config import to_toml
+from magnified.errors import MagnifiedError
 
 STEP_DIR = re.compile(r"^step_(\d{7,})$")
 OPTIMIZER_META = "magnified_optimizer"
 TRAIN_WEIGHTS = "train_weights.safetensors"  # raw weights behind a weight-averaged model.safetensors
+MANIFEST = "manifest.json"  # {"sha256": {file name: hex digest}}, written last: a checkpoint without one is unfinished
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(MagnifiedError, RuntimeError):
     """A checkpoint cannot be written or read; the message names the path."""
 
 
@@ -54,13 +58,66 @@ def checkpoint_dir(run_dir: str | Path, step: int) -> Path:
 
 
 def latest_checkpoint(run_dir: str | Path) -> Path | None:
-    """The complete checkpoint with the highest step under RUN/checkpoints, or None (temp dirs ignored)."""
+    """The finished checkpoint (one with a manifest) with the highest step under RUN/checkpoints, or None.
+    Temp dirs are ignored; a newer step directory without a manifest is skipped with a warning on stderr."""
     root = Path(run_dir) / "checkpoints"
     if not root.is_dir():
         return None
-    found = [(int(m.group(1)), p) for p in root.iterdir()
-             if (m := STEP_DIR.match(p.name)) and (p / "state.json").is_file()]
-    return max(found)[1] if found else None
+    steps = sorted(((int(m.group(1)), p) for p in root.iterdir() if (m := STEP_DIR.match(p.name)) and p.is_dir()),
+                   reverse=True)
+    for _, p in steps:
+        if (p / MANIFEST).is_file():
+            return p
+        print(f"warning: skipping {p}: unfinished checkpoint (no {MANIFEST})", file=sys.stderr)
+    return None
+
+
+def has_checkpoints(run_dir: str | Path) -> bool:
+    """Whether RUN/checkpoints holds any step directory, finished or not."""
+    root = Path(run_dir) / "checkpoints"
+    return root.is_dir() and any(STEP_DIR.match(p.name) for p in root.iterdir())
+
+
+# ----------------------------------------------------------------------------- checksums
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_manifest(directory: Path) -> None:
+    """sha256 of every file in `directory`, written (atomically, fsynced) to MANIFEST."""
+    sums = {p.name: _sha256(p) for p in sorted(directory.iterdir()) if p.is_file() and p.name != MANIFEST}
+    tmp = directory / f"{MANIFEST}.tmp"
+    with open(tmp, "w") as f:
+        json.dump({"sha256": sums}, f, indent=1)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, directory / MANIFEST)
+
+
+def verify_checkpoint(directory: str | Path) -> None:
+    """CheckpointError naming the first file whose sha256 differs from the manifest's, or that is missing."""
+    d = Path(directory)
+    path = d / MANIFEST
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {d} is unfinished: no {MANIFEST} (its writer stopped before the end)")
+    try:
+        sums = json.loads(path.read_text())["sha256"]
+        if not isinstance(sums, dict) or not all(isinstance(v, str) for v in sums.values()):
+            raise TypeError("sha256 is not a table of strings")
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as e:
+        raise CheckpointError(f"{path}: cannot read the checksum manifest ({type(e).__name__}: {e})") from None
+    for name, want in sums.items():
+        f = d / name
+        if Path(name).name != name or not f.is_file():
+            raise CheckpointError(f"{f}: listed in {MANIFEST} but missing (damaged checkpoint)")
+        if _sha256(f) != want:
+            raise CheckpointError(f"{f}: sha256 differs from {MANIFEST} (the file is damaged)")
 
 
 # ----------------------------------------------------------------------------- tensors
@@ -221,6 +278,7 @@ def save_checkpoint(directory: str | Path, policy: torch.nn.Module, tokenizer: A
         for p in tmp.iterdir():
             with open(p, "rb") as f:
                 os.fsync(f.fileno())
+        write_manifest(tmp)
         if final.exists():  # re-saving a step: move the old one aside first, os.replace needs an empty target
             old = final.with_name(f"{final.name}.old-{os.getpid()}")
             os.replace(final, old)

@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from magnified.io.protos import load_messages
+from magnified.errors import MagnifiedError
 
 SCHEMA_VERSION = 2  # 2 added group_id and waypoint_token_ends
 READABLE_VERSIONS = (1, 2)  # what the decoder accepts: old archives still read
@@ -33,7 +34,7 @@ def messages() -> dict[str, type]:
     return load_messages(PROTO_PATH)
 
 
-class RolloutRejected(ValueError):
+class RolloutRejected(MagnifiedError, ValueError):
     """A rollout message failed validation; `reason` is one of REJECT_REASONS."""
 
     def __init__(self, reason: str, detail: str):

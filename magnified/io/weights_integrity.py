@@ -7,9 +7,10 @@ import json
 import time
 
 from magnified.io.rollout import messages
+from magnified.errors import MagnifiedError
 
 
-class WeightsRefused(ValueError):
+class WeightsRefused(MagnifiedError, ValueError):
     """A weights payload failed an integrity check (format, size, sha256 or version); it must not be loaded."""
 
 

@@ -11,7 +11,7 @@ from safetensors.torch import load_file
 
 from magnified.config import Config, ConfigError, load_config
 from magnified.inputs.tokenizer import TokenizerError, load_tokenizer
-from magnified.io.checkpoint import CheckpointError, load_state_tensors, read_state
+from magnified.io.checkpoint import CheckpointError, load_state_tensors, read_state, verify_checkpoint
 from magnified.io.weights import unpack_weights
 from magnified.io.weights_integrity import WeightsRefused
 from magnified.policy.base import Policy, pick_device
@@ -39,10 +39,12 @@ class LoadedWeights:
 
 
 def load_checkpoint(directory: str | Path, device: torch.device | str | None = None) -> LoadedCheckpoint:
-    """The policy, tokenizer, config and state of a checkpoint directory; the policy is on `device`."""
+    """The policy, tokenizer, config and state of a checkpoint directory; the policy is on `device`. Every
+    file is checked against the checkpoint's sha256 manifest first."""
     d = Path(directory)
     if not d.is_dir():
         raise CheckpointError(f"checkpoint {d} does not exist")
+    verify_checkpoint(d)
     for name in ("model.safetensors", "tokenizer.json", "config.toml", "state.json"):
         if not (d / name).is_file():
             raise CheckpointError(f"checkpoint {d} is incomplete: no {name}")

@@ -5,6 +5,7 @@ from typing import Any, Callable
 
 import torch
 
+from magnified.config import ConfigError
 from magnified.policy.base import Policy, pick_device
 from magnified.policy.builtin import BuiltinPolicy
 from magnified.policy.hf import HFPolicy
@@ -36,6 +37,6 @@ def build_policy(cfg: Any, tokenizer: Any, checkpoint_dir: str | None = None,
     """Build the policy named by cfg.model.backend (randomly initialised; see checkpoint.py to load)."""
     name = cfg.model.backend
     if name not in BACKENDS:
-        raise KeyError(f"unknown model.backend {name!r} (known: {', '.join(sorted(BACKENDS))})")
+        raise ConfigError(f"unknown model.backend {name!r} (known: {', '.join(sorted(BACKENDS))})")
     policy = BACKENDS[name](cfg, tokenizer, checkpoint_dir)
     return policy.to(device if device is not None else pick_device())

@@ -9,9 +9,10 @@ import numpy as np
 from magnified.config import RewardConfig
 from magnified.metrics.planning import PlanCosts, route_arc_length
 from magnified.metrics.kinematics import kinematic_flags
+from magnified.errors import MagnifiedError
 
 
-class RewardError(ValueError):
+class RewardError(MagnifiedError, ValueError):
     """A reward was built or called with unknown terms or missing inputs."""
 
 

@@ -9,6 +9,7 @@ import time
 from typing import Iterator
 
 import zenoh
+from magnified.errors import MagnifiedError
 
 log = logging.getLogger(__name__)
 
@@ -26,7 +27,7 @@ _NAME = re.compile(r"^[A-Za-z0-9_.\-]{1,128}$")
 #   access_control(): only the learner serves weights, only actors publish rollouts.
 
 
-class TransportError(RuntimeError):
+class TransportError(MagnifiedError, RuntimeError):
     """A session cannot be opened, or the network is not in the state the caller needs."""
 
 

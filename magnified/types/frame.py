@@ -4,9 +4,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from magnified.errors import MagnifiedError
 
 
-class SceneError(ValueError):
+class SceneError(MagnifiedError, ValueError):
     """A Scene (or one of its parts) breaks its documented shapes or invariants."""
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import BinaryIO, Iterable, Iterator
 
 import numpy as np
+from magnified.errors import MagnifiedError
 
 log = logging.getLogger(__name__)
 
@@ -21,7 +22,7 @@ _MASK_DELTA = 0xA282EAD8
 _CRC32C_POLY = 0x82F63B78  # Castagnoli, bit-reflected
 
 
-class TFRecordError(ValueError):
+class TFRecordError(MagnifiedError, ValueError):
     """A record that is truncated or fails its CRC; names the file and the record's byte offset."""
 
     def __init__(self, path: str | os.PathLike, offset: int, problem: str):

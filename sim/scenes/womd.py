@@ -18,12 +18,13 @@ from magnified.types.roadgraph import FeatureKind, MapFeature, Roadgraph, Traffi
 from magnified.types.scene import Scene, Tracks
 from magnified.types.frame import SceneError
 from sim.scenes.tfrecord import BadRecords, TFRecordError, index_records, iter_records, read_record, write_records
+from magnified.errors import MagnifiedError
 
 PROTO_PATH = Path(__file__).resolve().parent / "protos" / "scenario.proto"
 INT32_MAX = 2**31 - 1
 
 
-class ScenarioDecodeError(ValueError):
+class ScenarioDecodeError(MagnifiedError, ValueError):
     """A record's bytes are not a usable WOMD Scenario; the message names where they came from."""
 
 

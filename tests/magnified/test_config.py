@@ -38,3 +38,30 @@ def test_default_toml_lists_every_field_and_round_trips():
     again = tomllib.loads(to_toml(cfg))
     assert again == tree
     assert all(row[2] for row in describe()), "every field has a help string"
+
+
+@pytest.mark.parametrize("override, message", [
+    ("rl.alpha=nan", "rl.alpha must be a finite number"),
+    ("rl.alpha=inf", "rl.alpha must be a finite number"),
+    ("rl.alpha=-1", "rl.alpha must be >= 0"),
+    ("rl.alpha=1.5", "rl.alpha must be >= 0 and <= 1"),
+    ("sft.steps=-3", "sft.steps must be >= 1"),
+    ("sft.batch_size=0", "sft.batch_size must be >= 1"),
+    ("actor.num_actors=0", "actor.num_actors must be >= 1"),
+    ("rl.temperature=0", "rl.temperature must be > 0"),
+    ("eval.agents=nobody", "eval.agents must be log | idm"),
+])
+def test_bad_values_are_refused_naming_the_key(override, message):
+    with pytest.raises(ConfigError, match=message):
+        load_config(None, [override])
+
+
+def test_every_numeric_field_has_a_range():
+    import dataclasses
+    import typing
+    from magnified.config import Config
+    for section in dataclasses.fields(Config):
+        cls = typing.get_type_hints(Config)[section.name]
+        for f in dataclasses.fields(cls):
+            if typing.get_type_hints(cls)[f.name] in (int, float):
+                assert any(b is not None for b in f.metadata["range"]), f"{section.name}.{f.name} has no range"

@@ -46,8 +46,8 @@ def test_save_load_identical_outputs(tmp_path, trained):
     d = save_checkpoint(checkpoint_dir(tmp_path, 1), policy, tok, cfg,
                         {"step": 1, "data_position": {"samples_seen": 2}}, optimizer=opt)
     assert d == tmp_path / "checkpoints" / "step_0000001"
-    assert sorted(p.name for p in d.iterdir()) == ["config.toml", "model.safetensors", "optimizer.safetensors",
-                                                     "state.json", "tokenizer.json"]
+    assert sorted(p.name for p in d.iterdir()) == ["config.toml", "manifest.json", "model.safetensors",
+                                                     "optimizer.safetensors", "state.json", "tokenizer.json"]
     loaded = load_checkpoint(d, device="cpu")
     p2, tok2, cfg2, state = loaded.policy, loaded.tokenizer, loaded.cfg, loaded.state
     assert cfg2 == cfg and tok2.vocab_size == tok.vocab_size
@@ -93,7 +93,7 @@ class FullDiskTokenizer(BuiltinTokenizer):
         raise OSError(errno.ENOSPC, "No space left on device")
 
 
-def test_atomic_write_and_latest(tmp_path, trained):
+def test_atomic_write_and_latest(tmp_path, trained, capsys):
     cfg, tok, policy, opt, _, _ = trained
     run = tmp_path / "run"
     assert latest_checkpoint(run) is None
@@ -104,8 +104,9 @@ def test_atomic_write_and_latest(tmp_path, trained):
     names = sorted(p.name for p in (run / "checkpoints").iterdir())
     assert names == ["step_0000003", "step_0000012"]  # nothing half-written is left behind
     (run / "checkpoints" / "step_0000099.tmp-abc").mkdir()  # a crashed writer's temp dir
-    (run / "checkpoints" / "step_0000050").mkdir()  # incomplete (no state.json)
+    (run / "checkpoints" / "step_0000050").mkdir()  # unfinished (no manifest)
     assert latest_checkpoint(run) == checkpoint_dir(run, 12)
+    assert "skipping" in capsys.readouterr().err
     # Re-saving a step replaces it whole.
     save_checkpoint(checkpoint_dir(run, 12), policy, tok, cfg, {"step": 12, "policy_version": 7})
     assert json.loads((checkpoint_dir(run, 12) / "state.json").read_text())["policy_version"] == 7
@@ -121,4 +122,24 @@ def test_load_errors_name_the_path(tmp_path, trained):
         load_checkpoint(d, device="cpu")
     (d / "config.toml").unlink()
     with pytest.raises(CheckpointError, match="config.toml"):
+        load_checkpoint(d, device="cpu")
+
+
+def test_a_flipped_byte_in_any_file_is_refused_naming_the_file(tmp_path, trained):
+    cfg, tok, policy, opt, _, _ = trained
+    d = save_checkpoint(tmp_path / "ck", policy, tok, cfg, {"step": 1}, optimizer=opt)
+    manifest = json.loads((d / "manifest.json").read_text())["sha256"]
+    assert sorted(manifest) == ["config.toml", "model.safetensors", "optimizer.safetensors", "state.json",
+                                "tokenizer.json"]
+    for name in manifest:
+        clean = (d / name).read_bytes()
+        damaged = bytearray(clean)
+        damaged[len(damaged) // 2] ^= 0x01  # inside the tensor data for the safetensors files
+        (d / name).write_bytes(bytes(damaged))
+        with pytest.raises(CheckpointError, match=f"{name}: sha256 differs"):
+            load_checkpoint(d, device="cpu")
+        (d / name).write_bytes(clean)
+    load_checkpoint(d, device="cpu")
+    (d / "manifest.json").unlink()
+    with pytest.raises(CheckpointError, match="unfinished"):
         load_checkpoint(d, device="cpu")

@@ -4,7 +4,7 @@ import dataclasses
 import pytest
 import torch
 
-from magnified.config import load_config
+from magnified.config import ConfigError, load_config
 from magnified.policy.builtin import BuiltinPolicy
 from magnified.policy.base import SampleOutput, finish_sample, sft_loss
 from magnified.policy.registry import build_policy
@@ -191,7 +191,7 @@ def test_default_size_and_config_errors():
     images = torch.zeros(1, 64, 64, 3, dtype=torch.uint8)
     with pytest.raises(ValueError, match="128"):
         policy.encode(images, torch.zeros(1, 3, dtype=torch.long), torch.ones(1, 3, dtype=torch.bool))
-    with pytest.raises(KeyError, match="backend"):
+    with pytest.raises(ConfigError, match="backend"):
         build_policy(dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, backend="nope")), tok)
 
 
