@@ -4,6 +4,7 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import sys
 import time
 
 import numpy as np
@@ -11,12 +12,13 @@ import torch
 
 from magnified.io.checkpoint import CheckpointError, load_state_tensors
 from magnified.config import Config
+from magnified.errors import USER_ERRORS, error_line
 from magnified.policy.planner import ModelPlanner
 from magnified.rl.rewards import Reward
 from magnified.rl.scoring import collect_rollouts
 from magnified.transport.endpoints import ActorEndpoint
 from magnified.io.weights_integrity import WeightsRefused
-from magnified.transport.session import open_session, resolve_run
+from magnified.transport.session import LearnerNotFound, open_session, resolve_run
 from magnified.io.weights import unpack_weights
 from magnified.policy.loading import policy_from_weights
 from sim.scenes.womd import SceneDataset
@@ -133,8 +135,23 @@ class Actor:
                 last_print = now
 
 
-def actor_main(index: int, count: int, cfg: Config, scenes: str, run: str) -> None:
-    """Entry point of actor process `index` of `count` (run under multiprocessing spawn)."""
+def actor_main(index: int, count: int, cfg: Config, scenes, run: str, report=None) -> None:
+    """Entry point of actor process `index` of `count` (run under multiprocessing spawn). An error of the
+    project's own or of the OS goes to the parent as one line through `report` (a Connection; the parent
+    prints it once) and the process exits with 2; without `report` it is raised."""
+    try:
+        _actor(index, count, cfg, scenes, run)
+    except USER_ERRORS as e:
+        if report is None:
+            raise
+        line = error_line(e)
+        if isinstance(e, LearnerNotFound):
+            line += f" (connecting to {', '.join(cfg.transport.connect)})"
+        report.send_bytes(line.encode("utf-8"))
+        sys.exit(2)
+
+
+def _actor(index: int, count: int, cfg: Config, scenes, run: str) -> None:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s", datefmt="%H:%M:%S")
     torch.set_num_threads(1)

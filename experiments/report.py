@@ -2,12 +2,14 @@
 from __future__ import annotations
 
 import argparse
+import sys
 import json
 import math
 from pathlib import Path
 
 from experiments.claims import comparison_line, sampled_line
 from sim.compare import VERDICT_MAX_ADE_RELATIVE, VERDICT_MAX_P, compare_dirs, write_outputs
+from magnified.errors import add_debug_flag, run_command
 
 PLANNING_COLUMNS = (("ade_8s", "ADE@8s [m]"), ("overlap_rate", "Overlap Rate"), ("overlap_count", "Overlap Count"),
                     ("offroad_rate", "Off-Road Rate"), ("route_progress", "Route Progress"))
@@ -170,6 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.report", description=__doc__)
     p.add_argument("demo_dir", nargs="?", default="runs/demo", help="demo run directory (default: runs/demo)")
     p.add_argument("--elapsed-s", type=float, default=None, help="wall time of the whole demo, for the report [s]")
+    add_debug_flag(p)
     args = p.parse_args(argv)
     path = demo_report(Path(args.demo_dir), args.elapsed_s)
     print(path.read_text())
@@ -178,4 +181,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(run_command(main))

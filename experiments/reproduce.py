@@ -37,6 +37,7 @@ from experiments.grid_report import update_readme, write_report
 from experiments.grid import (CLAIM_CELLS, DEFAULT_RLFT, OPEN_LOOP_K, RLFT_VARIANTS, SFT_VARIANTS, Step, eval_dir,
                               final_checkpoint, rl_seed_value, rlft_dir, sft_dir)
 from experiments.launch import free_port, loopback_args
+from magnified.errors import add_debug_flag, run_command
 
 def plan(args: argparse.Namespace) -> list[Step]:
     """Every step of the grid, in an order that respects the dependencies."""
@@ -247,6 +248,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="also rewrite README's generated results block from this report and --demo's")
     p.add_argument("--demo", default="runs/demo", help="demo run whose report goes into the README (default: runs/demo)")
     p.add_argument("--docs", default="docs/results", help="where the README's result images go (default: docs/results)")
+    add_debug_flag(p)
     args = p.parse_args(argv)
     if "sft" not in args.sft_variants and args.rlft_variants:
         p.error("the RLFT cells start from the default SFT: keep `sft` in --sft-variants")
@@ -276,4 +278,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(run_command(main))

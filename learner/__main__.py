@@ -2,12 +2,14 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
-from magnified.config import ConfigError, add_config_args, config_from_args, describe
+from magnified.config import add_config_args, config_from_args, describe
+from magnified.errors import add_debug_flag, run_command
 from learner.sft import main as sft_main
-from magnified.io.checkpoint import CheckpointError
 from magnified.io.checkpoint import latest_checkpoint
+from magnified.io.run_dir import claim_run_dir
 import learner.rlft
 
 SFT_RUN = "runs/sft"
@@ -21,16 +23,24 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m learner", description=__doc__)
     p.add_argument("--stage", choices=("sft", "rlft"), default="rlft", help="sft: train from logs; rlft (default): serve actors")
     add_config_args(p)
-    p.add_argument("--scenes", default=None, metavar="GLOB", help="training scenes (default: data.train_glob)")
-    p.add_argument("--eval-scenes", default=None, metavar="GLOB", help="held-out scenes for open-loop eval (default: data.eval_glob)")
+    p.add_argument("--scenes", default=None, nargs="+", metavar="GLOB",
+                   help="training scene shards: globs or paths, several allowed (default: data.train_glob)")
+    p.add_argument("--eval-scenes", default=None, nargs="+", metavar="GLOB",
+                   help="held-out scene shards for open-loop eval: globs or paths (default: data.eval_glob)")
     p.add_argument("--out", default=None, metavar="RUN", help=f"run directory (default: {SFT_RUN} for sft, runs/rlft for rlft)")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint under RUN")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start over in a RUN that already has checkpoints, moving the old run aside to RUN.old-<time>")
     p.add_argument("--max-steps", type=int, default=None, help="stop after this (absolute) step")
     p.add_argument("--init", default=None, metavar="CKPT", help=f"initial weights (rlft default: newest under {SFT_RUN})")
     p.add_argument("--serial", action="store_true",
                    help="rlft: sample rollouts in this process instead of serving `python -m actors` (no network)")
     p.add_argument("--help-config", action="store_true", help="list every config key with its default and meaning")
-    return p.parse_args(argv)
+    add_debug_flag(p)
+    args = p.parse_args(argv)
+    if args.max_steps is not None and args.max_steps < 0:
+        p.error(f"--max-steps must be >= 0, not {args.max_steps}")
+    return args
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -39,27 +49,22 @@ def main(argv: list[str] | None = None) -> int:
         for key, default, text in describe():
             print(f"{key} = {default!r}\n    {text}")
         return 0
-    try:
-        cfg = config_from_args(args)
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    if args.stage == "sft":
-        args.out = args.out or SFT_RUN
-        try:
-            return sft_main(args, cfg)
-        except (CheckpointError, FileNotFoundError) as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-    if args.init is None and not args.resume:
+    cfg = config_from_args(args)
+    args.out = args.out or (SFT_RUN if args.stage == "sft" else "runs/rlft")
+    if args.stage == "rlft" and args.init is None and not args.resume:
         newest = latest_checkpoint(SFT_RUN)
         if newest is None:
             print(NO_SFT_CHECKPOINT, file=sys.stderr)
             return 2
         args.init = str(newest)
-    args.out = args.out or "runs/rlft"
-    return learner.rlft.main(args, cfg)
+    # One learner per run directory; under torchrun only rank 0 writes the run.
+    lock = claim_run_dir(args.out, args.resume, args.overwrite) if int(os.environ.get("RANK", "0")) == 0 else None
+    try:
+        return sft_main(args, cfg) if args.stage == "sft" else learner.rlft.main(args, cfg)
+    finally:
+        if lock is not None:
+            lock.release()
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_command(main))

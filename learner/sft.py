@@ -387,7 +387,8 @@ def main(args: Any, cfg: Config) -> int:
               f"ADE@3/5/8s {ev['ade_3s']:.2f}/{ev['ade_5s']:.2f}/{ev['ade_8s']:.2f} m, "
               f"FDE@8s {ev['fde_8s']:.2f} m, parse failures {100 * ev['parse_failure_rate']:.1f}%, "
               f"constant velocity ADE@8s {ev['cv_ade_8s']:.2f} m"
-              + (f" ({100 * (1 - ev['ade_8s_vs_cv']):.0f}% lower)" if ev["cv_ade_8s"] > 0.1 else ""))
+              + (f" ({100 * abs(1 - ev['ade_8s_vs_cv']):.0f}% {'lower' if ev['ade_8s_vs_cv'] <= 1 else 'higher'})"
+                 if ev["cv_ade_8s"] > 0.1 else ""))
     else:
         print(f"SFT done: step {result.step} in {result.wall_s:.0f} s (no eval scenes)")
     print(json.dumps(info))

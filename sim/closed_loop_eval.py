@@ -23,7 +23,8 @@ from magnified.config import Config, ConfigError, add_config_args, config_from_a
 from sim.eval.closed_loop import EvalSettings, Timing, evaluate_batch
 from sim.eval.results import SceneResult, summarize
 from sim.eval.baselines import POLICIES, make_planner, policy_name
-from magnified.io.checkpoint import latest_checkpoint
+from magnified.errors import add_debug_flag, run_command
+from magnified.io.checkpoint import CheckpointError, latest_checkpoint
 from sim.scenes.womd import SceneDataset
 from sim.eval.highway_live import evaluate_highway
 from sim.eval import outputs as eval_report, video as vid
@@ -39,8 +40,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m sim.closed_loop_eval", description=__doc__.splitlines()[0])
     p.add_argument("--policy", default=None,
                    help=f"checkpoint directory, or one of {', '.join(POLICIES)} (default: the newest under {DEFAULT_RUN})")
-    p.add_argument("--scenes", default=None, help="glob, directory or file of scene shards (default: data.eval_glob), or highway:ENV_ID for "
-                        "live highway-env episodes (e.g. highway:highway-v0; no videos, one process)")
+    p.add_argument("--scenes", default=None, nargs="+", metavar="GLOB",
+                   help="globs, directories or files of scene shards, several allowed (default: data.eval_glob), or "
+                        "highway:ENV_ID for live highway-env episodes (e.g. highway:highway-v0; no videos, one process)")
     p.add_argument("--out", default=None, help="output directory (default: runs/eval/<policy name>)")
     p.add_argument("--replan-every", type=int, default=None, help="re-plan period K [10 Hz steps] (eval.replan_every)")
     p.add_argument("--agents", choices=("log", "idm"), default=None, help="how other agents move (eval.agents)")
@@ -53,6 +55,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="also score K plans per scene sampled at rl.temperature, open loop, and write their per-scene "
                         "means (eval.samples; checkpoint policies only)")
     add_config_args(p)
+    add_debug_flag(p)
     return p.parse_args(argv)
 
 
@@ -67,8 +70,8 @@ def resolve_config(args: argparse.Namespace) -> Config:
 def default_policy() -> str:
     ckpt = latest_checkpoint(DEFAULT_RUN)
     if ckpt is None:
-        raise SystemExit(
-            f"error: no RLFT checkpoint under {DEFAULT_RUN}/checkpoints. Make one with\n"
+        raise CheckpointError(
+            f"no RLFT checkpoint under {DEFAULT_RUN}/checkpoints. Make one with\n"
             f"  python -m learner --stage sft --scenes data/synthetic/train --out runs/sft\n"
             f"  python -m learner --stage rlft --init runs/sft/checkpoints/step_NNNNNNN --out {DEFAULT_RUN}\n"
             f"or evaluate something else: --policy constant_velocity | log | CHECKPOINT_DIR")
@@ -105,9 +108,10 @@ def _worker_batch(job: tuple[int, list[int], int]) -> tuple[list[SceneResult], T
                      first, keep)
 
 
-def run(policy: str, scenes_spec: str, cfg: Config, video: int = 0, progress: bool = True) -> tuple[list[SceneResult], Timing]:
+def run(policy: str, scenes_spec: str | list[str], cfg: Config, video: int = 0,
+        progress: bool = True) -> tuple[list[SceneResult], Timing]:
     """Evaluate `policy` on the scenes; returns per-scene results in scene order and the time split."""
-    if scenes_spec.startswith(LIVE_HIGHWAY):
+    if isinstance(scenes_spec, str) and scenes_spec.startswith(LIVE_HIGHWAY):
         if cfg.eval.samples > 0:
             raise NotImplementedError("--samples scores log scenes; live highway-env episodes have no fixed log to sample on")
         n = cfg.eval.num_scenes if cfg.eval.num_scenes > 0 else cfg.data.num_eval_scenes
@@ -116,14 +120,16 @@ def run(policy: str, scenes_spec: str, cfg: Config, video: int = 0, progress: bo
     dataset = SceneDataset(scenes_spec, skip_bad=cfg.data.skip_bad_records)
     n = len(dataset) if cfg.eval.num_scenes <= 0 else min(cfg.eval.num_scenes, len(dataset))
     if n == 0:
-        raise SystemExit(f"error: no scenes in {scenes_spec!r}")
+        raise FileNotFoundError(f"no scenes in {scenes_spec!r}")
     bs = max(1, cfg.eval.batch_size)
     jobs = [(s, list(range(s, min(s + bs, n))), video) for s in range(0, n, bs)]
     results: list[SceneResult] = []
     timing = Timing()
+    # Made here whatever the worker count: a bad policy fails once, in this process (a worker's initializer
+    # that raises makes the pool respawn it forever).
+    planner = make_planner(policy, cfg)
     bar = tqdm(total=n, desc="closed-loop eval", unit="scene", disable=not progress, file=sys.stderr)
     if cfg.eval.workers <= 1:
-        planner = make_planner(policy, cfg)
         sampler = sampling_planner(planner) if cfg.eval.samples > 0 else None
         settings = EvalSettings.from_config(cfg)
         for first, idx, keep in jobs:
@@ -132,6 +138,7 @@ def run(policy: str, scenes_spec: str, cfg: Config, video: int = 0, progress: bo
             timing.add(t)
             bar.update(len(idx))
     else:
+        del planner
         ctx = mp.get_context("spawn")
         with ctx.Pool(cfg.eval.workers, initializer=_worker_init, initargs=(policy, cfg, scenes_spec)) as pool:
             for res, t in pool.imap(_worker_batch, jobs):
@@ -182,12 +189,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     policy = args.policy or default_policy()
-    scenes = args.scenes or cfg.data.eval_glob
+    scenes = (args.scenes[0] if len(args.scenes) == 1 else args.scenes) if args.scenes else cfg.data.eval_glob
     out = Path(args.out or f"runs/eval/{policy_name(policy)}")
     t0 = time.perf_counter()
     try:
         results, timing = run(policy, scenes, cfg, video=max(args.video, 0))
-    except (FileNotFoundError, NotImplementedError) as e:
+    except NotImplementedError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     metrics = write_outputs(out, results, timing, cfg, policy, scenes, max(args.video, 0))
@@ -200,4 +207,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_command(main))

@@ -12,7 +12,7 @@ import numpy as np
 
 from sim.eval.paired import (MEAN_METHOD, MIN_RESAMPLES, RATE_METHOD, MeanComparison, RateComparison, paired_mean,
                              paired_rate)
-from magnified.errors import MagnifiedError
+from magnified.errors import MagnifiedError, add_debug_flag, run_command
 
 RATE_KEYS = ("overlap_rate", "offroad_rate", "parse_failure_rate", "kinematic_infeasibility_rate")  # 0/1 per scene
 CONTINUOUS_KEYS = ("ade_3s", "ade_5s", "ade_8s", "fde_3s", "fde_5s", "fde_8s", "overlap_count", "route_progress")
@@ -267,7 +267,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap's numpy Generator (default: 0)")
     p.add_argument("--resamples", type=int, default=MIN_RESAMPLES,
                    help=f"bootstrap resamples per continuous metric, at least {MIN_RESAMPLES} (default: {MIN_RESAMPLES})")
-    p.add_argument("--debug", action="store_true", help="on an error, show the traceback")
+    add_debug_flag(p)
     return p.parse_args(argv)
 
 
@@ -289,4 +289,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_command(main))

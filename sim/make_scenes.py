@@ -20,6 +20,7 @@ from magnified.config import ConfigError, add_config_args, config_from_args
 from magnified.types.scene import Scene
 from sim.scenes.womd import write_scenes
 from sim.scenes.synthetic.generate import generate_scenes
+from magnified.errors import add_debug_flag, run_command
 
 EVAL_SEED_OFFSET = 1_000_003
 SHARD_NAME = "scenes.tfrecord-{:05d}-of-{:05d}"
@@ -93,6 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2,
                         help="processes writing the train and eval splits side by side (default: 2; 1 = one after the other)")
     add_config_args(parser)
+    add_debug_flag(parser)
     args = parser.parse_args(argv)
     try:
         data = config_from_args(args).data
@@ -113,10 +115,10 @@ def main(argv: list[str] | None = None) -> int:
                 for line in pool.starmap(make_split, jobs):
                     print(line, flush=True)
     except ConfigError as e:
-        print(f"make_scenes: error: {e}", file=sys.stderr)
+        print(f"error: {e}", file=sys.stderr)
         return 2
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_command(main))

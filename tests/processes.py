@@ -1,6 +1,7 @@
 """Helpers for tests that run real learner and actor processes over loopback Zenoh."""
 from __future__ import annotations
 
+import codecs
 import json
 import subprocess
 import sys
@@ -49,8 +50,11 @@ class Drained(subprocess.Popen):
         self._reader.start()
 
     def _read(self) -> None:
-        for chunk in iter(lambda: self.stdout.read(4096), ""):
-            self._chunks.append(chunk)
+        # read1 returns what is there (a text-mode read(n) would wait for n characters), so output() is current.
+        decoder = codecs.getincrementaldecoder("utf-8")("replace")
+        for chunk in iter(lambda: self.stdout.buffer.read1(4096), b""):
+            self._chunks.append(decoder.decode(chunk))
+        self._chunks.append(decoder.decode(b"", final=True))
 
     def output(self) -> str:
         """Everything it wrote so far (all of it once it has exited)."""

@@ -2,11 +2,13 @@
 from __future__ import annotations
 
 import argparse
+import sys
 import logging
 import signal
 import threading
 
 from magnified.config import add_config_args, config_from_args
+from magnified.errors import add_debug_flag, run_command
 from magnified.transport.session import find_learner_runs, open_session
 
 log = logging.getLogger("magnified.transport")
@@ -17,6 +19,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m magnified.transport", description=main.__doc__)
     parser.add_argument("command", choices=("router", "runs"))
     add_config_args(parser)
+    add_debug_flag(parser)
     args = parser.parse_args(argv)
     cfg = config_from_args(args).transport
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s", datefmt="%H:%M:%S")
@@ -34,4 +37,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(run_command(main))

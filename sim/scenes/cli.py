@@ -6,10 +6,11 @@ import json
 import sys
 from pathlib import Path
 
-from magnified.config import Config, ConfigError, add_config_args, config_from_args
+from magnified.config import Config, add_config_args, config_from_args
+from magnified.errors import add_debug_flag, run_command
 from magnified.types.scene import Scene
-from sim.scenes.tfrecord import BadRecords, TFRecordError
-from sim.scenes.womd import SceneDataset, ScenarioDecodeError, iter_scenes, resolve_paths
+from sim.scenes.tfrecord import BadRecords
+from sim.scenes.womd import SceneDataset, check_kept, iter_scenes, resolve_paths
 from magnified.inputs.raster import render
 from magnified.inputs.prompt import build_prompt
 
@@ -41,6 +42,8 @@ def cmd_info(args: argparse.Namespace, cfg: Config) -> int:
     skip = args.skip_bad or cfg.data.skip_bad_records
     paths = resolve_paths(args.glob)
     rows = [summarize(s) for s in iter_scenes(paths, skip_bad=skip, bad=bad)]
+    if skip:
+        check_kept(len(rows), bad, paths)
     if args.json:
         print(json.dumps(rows, indent=1))
     else:
@@ -78,11 +81,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     def command(name: str, help: str, func) -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=help, description=help)
-        p.add_argument("glob", metavar="GLOB",
-                       help="scene shards: a glob (quote it), a directory, or a single TFRecord file")
+        p.add_argument("glob", metavar="GLOB", nargs="+",
+                       help="scene shards: globs, directories or TFRecord files (several allowed)")
         p.add_argument("--skip-bad", action="store_true",
                        help="skip and count corrupt records instead of failing (also data.skip_bad_records)")
         add_config_args(p)
+        add_debug_flag(p)
         p.set_defaults(func=func)
         return p
 
@@ -102,10 +106,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args, config_from_args(args))
-    except (ConfigError, FileNotFoundError, TFRecordError, ScenarioDecodeError, IndexError) as e:
+    except IndexError as e:  # --index past the end
         print(f"error: {e}", file=sys.stderr)
-        return 1
+        return 2
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_command(main))

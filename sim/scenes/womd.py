@@ -285,6 +285,18 @@ def resolve_paths(spec: str | os.PathLike | Iterable[str | os.PathLike]) -> list
     return sorted(found)
 
 
+class NoScenesKept(MagnifiedError, ValueError):
+    """Skipping bad records left no scene at all."""
+
+
+def check_kept(kept: int, bad: BadRecords, paths: Sequence[Path]) -> None:
+    """NoScenesKept when skipping bad records left no scene at all (not a TFRecord file, or all corrupt)."""
+    if kept == 0:
+        first = f"; the first: {bad.messages[0]}" if bad.messages else ""
+        raise NoScenesKept(f"--skip-bad kept 0 scenes of {', '.join(map(str, paths))}: {bad.count} bad records "
+                            f"skipped{first}")
+
+
 def write_scenes(path: str | os.PathLike, scenes: Iterable[Scene]) -> list[int]:
     """Write scenes as one Scenario TFRecord shard (atomically); returns each record's byte offset."""
     return write_records(path, (encode_scene(s) for s in scenes))
@@ -321,6 +333,8 @@ class SceneDataset:
         per_file = [index_records(p, verify_data=skip_bad, skip_bad=skip_bad, bad=self.bad) for p in self.paths]
         self._file = np.concatenate([np.full(len(o), i, np.int32) for i, o in enumerate(per_file)])  # (N,)
         self._offset = np.concatenate(per_file) if per_file else np.zeros(0, np.int64)  # (N,)
+        if skip_bad:
+            check_kept(len(self), self.bad, self.paths)
 
     def __len__(self) -> int:
         return int(len(self._offset))

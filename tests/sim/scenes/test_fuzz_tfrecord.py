@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from sim.scenes.synthetic.generate import generate_scenes
 from sim.scenes.tfrecord import BadRecords, TFRecordError, iter_records, masked_crc32c, write_records
-from sim.scenes.womd import SceneDataset, ScenarioDecodeError, encode_scene, iter_scenes
+from sim.scenes.womd import NoScenesKept, SceneDataset, ScenarioDecodeError, encode_scene, iter_scenes
 from tests.magnified.io.test_fuzz_files import mutated
 from tests.sim.scenes.test_womd import random_scene
 
@@ -97,9 +97,12 @@ def test_scene_dataset_gives_a_named_error_or_the_good_scenes(tmp_path_factory, 
             assert ds[i].scenario_id in ids
     except Exception as e:  # noqa: BLE001
         _check_error(e, path, len(data))
-    skipping = SceneDataset(path, skip_bad=True)  # checks every data CRC up front; never raises
-    assert len(skipping) + skipping.bad.count >= 1 or len(data) == 0
-    assert {s.scenario_id for s in skipping} <= ids
+    try:
+        skipping = SceneDataset(path, skip_bad=True)  # checks every data CRC up front
+    except NoScenesKept as e:  # only when it kept no scene at all
+        assert "kept 0 scenes" in str(e) and str(path) in str(e)
+        return
+    assert len(skipping) >= 1 and {s.scenario_id for s in skipping} <= ids
 
 
 @functools.cache

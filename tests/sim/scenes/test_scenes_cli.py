@@ -55,10 +55,10 @@ def test_info_table_and_errors(shards, tmp_path):
     assert lines[0].split()[:2] == ["#", "scenario_id"] and len(lines) == 6
     assert lines[-1] == "total: 4 scenes, 14 tracks, 88 map features in 2 files"
     missing = run("info", str(tmp_path / "nothing-*"))
-    assert missing.returncode == 1 and "no scene files match" in missing.stderr
+    assert missing.returncode == 2 and "no scene files match" in missing.stderr
     assert "Traceback" not in missing.stderr
     unknown = run("info", str(shards), "--set", "data.no_such_key=1")
-    assert unknown.returncode == 1 and "data.no_such_key" in unknown.stderr
+    assert unknown.returncode == 2 and "data.no_such_key" in unknown.stderr
     # A corrupted shard: a clear error naming the file and the record's offset, no traceback.
     bad = tmp_path / "bad.tfrecord"
     raw = bytearray((shards / "scenes.tfrecord-00000-of-00002").read_bytes())
@@ -66,7 +66,7 @@ def test_info_table_and_errors(shards, tmp_path):
     raw[offset + 40] ^= 0xFF
     bad.write_bytes(bytes(raw))
     res = run("info", str(bad), "--json")
-    assert res.returncode == 1 and "Traceback" not in res.stderr
+    assert res.returncode == 2 and "Traceback" not in res.stderr
     assert f"{bad}: record at byte offset {offset}: bad data CRC" in res.stderr
     skipped = run("info", str(bad), "--skip-bad")
     assert skipped.returncode == 0 and "(1 bad records skipped)" in skipped.stdout
@@ -96,4 +96,4 @@ def test_render_and_prompt_match_the_library(shards, tmp_path):
     assert res.returncode == 0, res.stderr
     assert res.stdout.rstrip("\n") == prompt.build_prompt(scene, cfg.prompt)
     out_of_range = run("prompt", str(shards), "--index", "4")
-    assert out_of_range.returncode == 1 and "out of range" in out_of_range.stderr
+    assert out_of_range.returncode == 2 and "out of range" in out_of_range.stderr
