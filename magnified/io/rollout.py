@@ -15,8 +15,9 @@ import numpy as np
 from magnified.io.protos import load_messages
 from magnified.errors import MagnifiedError
 
-SCHEMA_VERSION = 2  # 2 added group_id and waypoint_token_ends
-READABLE_VERSIONS = (1, 2)  # what the decoder accepts: old archives still read
+SCHEMA_VERSION = 3  # 2 added group_id and waypoint_token_ends; 3 the closed-loop fields (mode ... executed_xy)
+READABLE_VERSIONS = (1, 2, 3)  # what the decoder accepts: old archives still read
+MODES = ("", "closed_loop")  # a rollout's mode: "" is open loop
 PROTO_PATH = Path(__file__).resolve().parent / "protos" / "rollout.proto"
 
 # Every reason a rollout can be rejected for, in the order the decoder checks them.
@@ -26,6 +27,7 @@ REJECT_REASONS = ("decode", "oversized", "schema_version", "length_mismatch", "t
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _MAX_NAME_CHARS = 256  # run, actor_id, scene_id, reward-term names
 _MAX_STATUS_CHARS = 4096  # parse_status
+_MAX_EXECUTED_STEPS = 10_000  # executed_xy rows (a drive's horizon is far shorter)
 _MAX_REWARD_TERMS = 64
 
 
@@ -77,6 +79,8 @@ class RolloutData:
     group_id: the plans sampled for one scene share it ("" when unknown, schema 1);
     waypoint_token_ends (K,) int32: the token holding waypoint k's reward, waypoint k's tokens being
     (end[k-1], end[k]] (empty when unknown, schema 1).
+    Closed loop (schema 3): mode "closed_loop", the drive's episode_id, the plan's replan_index and
+    executed_xy (N, 2) float32 [m], the path driven on it at 10 Hz (same frame); open loop: "", "", 0, (0, 2).
     """
 
     run: str
@@ -101,10 +105,15 @@ class RolloutData:
     created_unix_ns: int = field(default_factory=time.time_ns)
     group_id: str = ""
     waypoint_token_ends: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    mode: str = ""
+    episode_id: str = ""
+    replan_index: int = 0
+    executed_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
 
     _DTYPES = {"raster": np.uint8, "prompt_ids": np.int32, "output_ids": np.int32, "sample_logprobs": np.float32,
                "token_rewards": np.float32, "waypoints": np.float32, "overlap_counts": np.int32, "offroad": bool,
-               "ego_box": np.float32, "agent_boxes": np.float32, "waypoint_token_ends": np.int32}
+               "ego_box": np.float32, "agent_boxes": np.float32, "waypoint_token_ends": np.int32,
+               "executed_xy": np.float32}
 
     def __post_init__(self) -> None:
         for name, dtype in self._DTYPES.items():
@@ -127,7 +136,7 @@ class RolloutData:
         k = self.waypoints.shape[0] if self.waypoints.ndim == 2 else -1
         expected = {"raster": (None, None, 3), "prompt_ids": (None,), "output_ids": (None,),
                     "sample_logprobs": (t,), "token_rewards": (t,), "waypoints": (None, 2), "overlap_counts": (k,),
-                    "offroad": (k,), "ego_box": (5,), "agent_boxes": (None, 5)}
+                    "offroad": (k,), "ego_box": (5,), "agent_boxes": (None, 5), "executed_xy": (None, 2)}
         for name, shape in expected.items():
             got = getattr(self, name).shape
             if len(got) != len(shape) or any(s is not None and s != g for s, g in zip(shape, got)):
@@ -139,6 +148,8 @@ class RolloutData:
             raise ValueError(f"RolloutData.waypoint_token_ends has shape {ends.shape}, expected (0,) or ({k},)")
         if ends.size and (ends.min() < 0 or ends.max() >= t or np.any(np.diff(ends) <= 0)):
             raise ValueError("RolloutData.waypoint_token_ends must rise strictly within the output tokens")
+        if self.mode not in MODES:
+            raise ValueError(f"RolloutData.mode is {self.mode!r}, expected one of {MODES}")
 
     def equals(self, other: RolloutData) -> bool:
         """Field-by-field equality (arrays compared exactly, NaN equal to NaN)."""
@@ -165,7 +176,9 @@ class RolloutData:
             parse_ok=bool(self.parse_ok), parse_status=self.parse_status,
             ego_box=_le(self.ego_box, "<f4"), agent_boxes=_le(self.agent_boxes, "<f4"),
             num_agents=self.agent_boxes.shape[0], group_id=self.group_id,
-            waypoint_token_ends=_le(self.waypoint_token_ends, "<i4"))
+            waypoint_token_ends=_le(self.waypoint_token_ends, "<i4"), mode=self.mode, episode_id=self.episode_id,
+            replan_index=int(self.replan_index), executed_xy=_le(self.executed_xy, "<f4"),
+            num_executed=self.executed_xy.shape[0])
         msg.reward_terms.update(self.reward_terms)
         return msg
 
@@ -299,7 +312,7 @@ def _from_proto(m, limits: RolloutLimits) -> RolloutData:
     _check(m.schema_version in READABLE_VERSIONS, "schema_version",
            f"schema_version {m.schema_version}, expected one of {READABLE_VERSIONS}")
     # Sizes first: nothing below allocates more than the limits allow.
-    for name in ("run", "actor_id", "scene_id", "group_id"):
+    for name in ("run", "actor_id", "scene_id", "group_id", "mode", "episode_id"):
         _check(len(getattr(m, name)) <= _MAX_NAME_CHARS, "oversized", f"{name} longer than {_MAX_NAME_CHARS}")
     _check(len(m.parse_status) <= _MAX_STATUS_CHARS, "oversized", "parse_status too long")
     _check(max(m.raster_height, m.raster_width) <= limits.max_raster_px, "oversized",
@@ -310,6 +323,8 @@ def _from_proto(m, limits: RolloutLimits) -> RolloutData:
         _check(len(getattr(m, name)) <= 4 * limits.max_output_tokens, "oversized", f"{name} beyond max_output_tokens")
     _check(m.num_waypoints <= limits.max_waypoints, "oversized", f"num_waypoints {m.num_waypoints} beyond limit")
     _check(m.num_agents <= limits.max_agents, "oversized", f"num_agents {m.num_agents} beyond limit")
+    _check(m.num_executed <= _MAX_EXECUTED_STEPS, "oversized", f"num_executed {m.num_executed} beyond limit")
+    _check(m.mode in MODES, "decode", f"mode {m.mode!r}, expected one of {MODES}")
     _check(len(m.reward_terms) <= _MAX_REWARD_TERMS, "oversized", "too many reward terms")
     _check(all(len(k) <= _MAX_NAME_CHARS for k in m.reward_terms), "oversized", "reward term name too long")
     # Lengths.
@@ -328,13 +343,15 @@ def _from_proto(m, limits: RolloutLimits) -> RolloutData:
     ends = _array(m.waypoint_token_ends, "<i4", "waypoint_token_ends", k if m.waypoint_token_ends else 0)
     _check(ends.size == 0 or (ends.min() >= 0 and ends.max() < t and bool(np.all(np.diff(ends) > 0))),
            "length_mismatch", "waypoint_token_ends do not rise strictly within the output tokens")
+    executed_xy = _array(m.executed_xy, "<f4", "executed_xy", 2 * m.num_executed).reshape(m.num_executed, 2)
     # Values.
     if limits.vocab_size is not None:
         for name, ids in (("prompt_ids", prompt_ids), ("output_ids", output_ids)):
             _check(ids.size == 0 or (ids.min() >= 0 and ids.max() < limits.vocab_size), "token_out_of_vocab",
                    f"{name} outside [0, {limits.vocab_size})")
     for name, values in (("sample_logprobs", sample_logprobs), ("token_rewards", token_rewards),
-                         ("waypoints", waypoints), ("ego_box", ego_box), ("agent_boxes", agent_boxes)):
+                         ("waypoints", waypoints), ("ego_box", ego_box), ("agent_boxes", agent_boxes),
+                         ("executed_xy", executed_xy)):
         _check(bool(np.isfinite(values).all()), "nonfinite", f"{name} holds NaN or inf")
     _check(all(math.isfinite(v) for v in m.reward_terms.values()), "nonfinite", "reward_terms hold NaN or inf")
     raster = decode_png(m.raster_png, m.raster_height, m.raster_width)  # the costliest check goes last
@@ -344,7 +361,8 @@ def _from_proto(m, limits: RolloutLimits) -> RolloutData:
         sample_logprobs=sample_logprobs, token_rewards=token_rewards, waypoints=waypoints,
         overlap_counts=overlap_counts, offroad=offroad, parse_ok=m.parse_ok, parse_status=m.parse_status,
         ego_box=ego_box, agent_boxes=agent_boxes, reward_terms=dict(m.reward_terms),
-        created_unix_ns=m.created_unix_ns, group_id=m.group_id, waypoint_token_ends=ends)
+        created_unix_ns=m.created_unix_ns, group_id=m.group_id, waypoint_token_ends=ends, mode=m.mode,
+        episode_id=m.episode_id, replan_index=m.replan_index, executed_xy=executed_xy)
 
 
 def example_rollout(seed: int = 0, *, run: str = "test", actor_id: str = "actor-0", policy_version: int = 0,

@@ -95,7 +95,7 @@ def _truncated(m, rng, t):
 
 
 def _wrong_schema(m, rng, t):
-    m.schema_version = int(rng.choice([0, 3, 4, 255, 2**32 - 1]))  # none of READABLE_VERSIONS (1, 2)
+    m.schema_version = int(rng.choice([0, 4, 5, 255, 2**32 - 1]))  # none of READABLE_VERSIONS (1, 2, 3)
     return m.SerializeToString(), "schema_version"
 
 

@@ -164,7 +164,7 @@ def test_schema_2_carries_the_group_and_the_waypoint_spans_and_schema_1_still_re
     from magnified.io.rollout import READABLE_VERSIONS, SCHEMA_VERSION, RolloutData, RolloutLimits, RolloutRejected
 
     r = example_rollout(5)
-    assert SCHEMA_VERSION == 2 and r.group_id and len(r.waypoint_token_ends) == r.num_waypoints
+    assert SCHEMA_VERSION >= 2 and r.group_id and len(r.waypoint_token_ends) == r.num_waypoints
     back = RolloutData.from_proto(r.to_proto(), RolloutLimits())
     assert back.equals(r) and back.group_id == r.group_id
     old = r.to_proto()  # as a schema-1 writer sent it: no group, no spans
@@ -177,6 +177,29 @@ def test_schema_2_carries_the_group_and_the_waypoint_spans_and_schema_1_still_re
         RolloutData.from_proto(bad, RolloutLimits())
     assert e.value.reason == "length_mismatch"
     future = r.to_proto()
-    future.schema_version = 3
+    future.schema_version = SCHEMA_VERSION + 1
     with pytest.raises(RolloutRejected):
         RolloutData.from_proto(future, RolloutLimits())
+
+
+def test_schema_3_carries_the_closed_loop_fields_and_schema_2_still_reads():
+    from dataclasses import replace
+
+    from magnified.io.rollout import SCHEMA_VERSION, RolloutData, RolloutLimits, RolloutRejected
+
+    r = replace(example_rollout(6), mode="closed_loop", episode_id="actor0:3:1:0", replan_index=2,
+                executed_xy=np.array([[0.5, 0.0], [1.0, 0.1], [1.5, 0.1]], np.float32))
+    assert SCHEMA_VERSION == 3
+    back = RolloutData.from_proto(r.to_proto(), RolloutLimits())
+    assert back.equals(r) and back.executed_xy.shape == (3, 2) and back.replan_index == 2
+    old = example_rollout(6).to_proto()  # as a schema-2 writer sent it: none of the closed-loop fields
+    old.schema_version = 2
+    read = RolloutData.from_proto(old, RolloutLimits())
+    assert read.mode == "" and read.episode_id == "" and read.executed_xy.shape == (0, 2)
+    for field, value, reason in (("mode", "sideways", "decode"), ("num_executed", 4, "length_mismatch"),
+                                 ("executed_xy", np.full(6, np.nan, "<f4").tobytes(), "nonfinite")):
+        bad = r.to_proto()
+        setattr(bad, field, value)
+        with pytest.raises(RolloutRejected) as e:
+            RolloutData.from_proto(bad, RolloutLimits())
+        assert e.value.reason == reason, field
