@@ -15,12 +15,12 @@ from magnified.config import Config
 from magnified.errors import USER_ERRORS, error_line
 from magnified.policy.planner import ModelPlanner
 from magnified.rl.rewards import Reward
-from magnified.rl.scoring import collect_rollouts
 from magnified.transport.endpoints import ActorEndpoint
 from magnified.io.weights_integrity import WeightsRefused
 from magnified.transport.session import LearnerNotFound, open_session, resolve_run
 from magnified.io.weights import unpack_weights
 from magnified.policy.loading import policy_from_weights
+from sim.rollouts import collect
 from sim.scenes.womd import SceneDataset
 
 log = logging.getLogger("actors")
@@ -63,10 +63,9 @@ class Actor:
     def iteration(self) -> int:
         """Sample a batch of scenes, plan, score, publish; returns rollouts sent."""
         picks = self.rng.choice(self.shard, size=self.cfg.actor.scenes_per_batch)
-        rollouts = collect_rollouts(self.planner, self.reward, [self.dataset[int(i)] for i in picks],
-                                    samples_per_scene=self.cfg.actor.samples_per_scene, run=self.run,
-                                    actor_id=self.actor_id, policy_version=self.version, seed=self.seed,
-                                    generator=self.generator, batch_index=self.batches)
+        rollouts = collect(self.planner, self.reward, [self.dataset[int(i)] for i in picks], self.cfg, run=self.run,
+                           actor_id=self.actor_id, policy_version=self.version, seed=self.seed,
+                           generator=self.generator, batch_index=self.batches)
         self.batches += 1
         self.endpoint.send_rollouts(rollouts)
         self.sent += len(rollouts)

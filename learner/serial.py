@@ -1,7 +1,7 @@
 """Serial RLFT: the actor runs inside the learner process (`python -m learner --serial`).
 
 The learner's endpoint interface (publish_weights, take, live_actors, ...) served in-process: `take`
-samples fresh rollouts with the learner's current weights through the same `collect_rollouts` path as
+samples fresh rollouts with the learner's current weights through the same `sim.rollouts.collect` path as
 the actor processes, so every batch is on-policy (lag 0) and no network is involved. This is for a
 single machine, debugging, and the experiment grid of `python -m experiments.reproduce`; the distributed
 path (learner + `python -m actors`) trains the same loss on the same rollouts.
@@ -17,7 +17,7 @@ import torch
 from magnified.policy.planner import ModelPlanner
 from magnified.rl.rewards import Reward
 from magnified.io.rollout import RolloutData
-from magnified.rl.scoring import collect_rollouts
+from sim.rollouts import collect, rollouts_per_scene
 from magnified.transport.endpoints import IntakeStats
 
 ACTOR_ID = "serial"
@@ -40,8 +40,9 @@ class SerialEndpoint:
         self.version = version
 
     def take(self, n: int, timeout_s: float = 1.0) -> list[RolloutData]:
-        """n fresh rollouts: ceil(n / samples_per_scene) scenes, samples_per_scene plans each."""
-        per_scene = max(1, self.cfg.actor.samples_per_scene)
+        """n fresh rollouts: ceil(n / rollouts per scene) scenes (actor.samples_per_scene plans each, times the
+        re-plans of a drive in closed loop)."""
+        per_scene = rollouts_per_scene(self.cfg)
         step = self.worker.step
         seed = self.cfg.actor.seed
         rng = np.random.default_rng([seed, step])
@@ -51,10 +52,9 @@ class SerialEndpoint:
         was_training = policy.training
         policy.eval()
         try:
-            rollouts = collect_rollouts(self.planner, self.reward, [self.dataset[int(i)] for i in picks],
-                                        samples_per_scene=per_scene, run=self.worker.run, actor_id=ACTOR_ID,
-                                        policy_version=self.version, seed=seed, generator=generator,
-                                        batch_index=self.made)
+            rollouts = collect(self.planner, self.reward, [self.dataset[int(i)] for i in picks], self.cfg,
+                               run=self.worker.run, actor_id=ACTOR_ID, policy_version=self.version, seed=seed,
+                               generator=generator, batch_index=self.made)
         finally:
             policy.train(was_training)
         self.made += len(rollouts)

@@ -3,60 +3,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import math
 import tomllib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from magnified.errors import MagnifiedError
+from magnified.config_fields import ConfigError, Section, option as _f  # noqa: F401  (ConfigError: raised here too)
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "default.toml"
-
-
-class ConfigError(MagnifiedError, ValueError):
-    """A config file or override names an unknown key or holds a bad value."""
-
-
-def _f(default: Any, help: str, *, ge: float | None = None, gt: float | None = None, le: float | None = None,
-       lt: float | None = None, choices: tuple[str, ...] | None = None) -> Any:
-    """A dataclass field with a help string (shown by `describe`) and its allowed range or choices, which
-    every section checks when it is made (`Section.__post_init__`)."""
-    meta = {"help": help, "range": (ge, gt, le, lt), "choices": choices}
-    if isinstance(default, (list, dict)):
-        return field(default_factory=lambda d=default: type(d)(d), metadata=meta)
-    return field(default=default, metadata=meta)
-
-
-def _range_text(ge: float | None, gt: float | None, le: float | None, lt: float | None) -> str:
-    parts = [f">= {ge}" if ge is not None else "", f"> {gt}" if gt is not None else "",
-             f"<= {le}" if le is not None else "", f"< {lt}" if lt is not None else ""]
-    return " and ".join(p for p in parts if p)
-
-
-class Section:
-    """A config section: on construction every field is checked against its range or choices; floats must be
-    finite. Subclasses with cross-field rules add them in `check`."""
-
-    def __post_init__(self) -> None:
-        section = SECTION_NAMES.get(type(self).__name__, type(self).__name__)
-        for f in dataclasses.fields(self):
-            value, name = getattr(self, f.name), f"{section}.{f.name}"
-            if isinstance(value, float) and not math.isfinite(value):
-                raise ConfigError(f"{name} must be a finite number, not {value}")
-            choices = f.metadata.get("choices")
-            if choices is not None and value not in choices:
-                raise ConfigError(f"{name} must be {' | '.join(choices)}, not {value!r}")
-            ge, gt, le, lt = f.metadata.get("range", (None,) * 4)
-            if isinstance(value, (int, float)) and not isinstance(value, bool) and not (
-                    (ge is None or value >= ge) and (gt is None or value > gt)
-                    and (le is None or value <= le) and (lt is None or value < lt)):
-                raise ConfigError(f"{name} must be {_range_text(ge, gt, le, lt)}, not {value}")
-        self.check()
-
-    def check(self) -> None:
-        """Rules across fields (none by default)."""
 
 
 @dataclass(frozen=True)
@@ -177,6 +132,8 @@ class RLConfig(Section):
     batch_size: int = _f(64, "rollouts per learner step", ge=1)
     lr_peak: float = _f(8e-5, "peak learning rate", ge=0)
     warmup_frac: float = _f(0.2, "share of steps with linear warm-up, then constant", ge=0, le=1)
+    gamma_replan: float = _f(0.9, "closed loop: discount per re-plan of the rest of the drive's cost, which comes "
+                                   "back to a plan as its return to go", ge=0, le=1)
     gamma: float = _f(1.0, "per-token discount of the reward-to-go (1: a waypoint's cost reaches every token before "
                            "it)", ge=0, le=1)
     alpha: float = _f(0.7, "KL weight: (1-alpha) pg + alpha KL", ge=0, le=1)
@@ -230,6 +187,12 @@ class ActorConfig(Section):
     samples_per_scene: int = _f(2, "plans sampled per scene", ge=1)
     seed: int = _f(0, "base seed; actor i uses seed + i", ge=0)
     connect_timeout_s: float = _f(120.0, "give up waiting for the learner after this long [s]", gt=0)
+    mode: str = _f("open_loop", "open_loop: each plan scored against the log (the paper's); closed_loop: each scene "
+                                "is driven in the simulator, re-planning every actor.replan_every steps, and every "
+                                "plan is scored on what was executed", choices=("open_loop", "closed_loop"))
+    agents: str = _f("log", "closed loop: other agents follow the log | idm", choices=("log", "idm"))
+    replan_every: int = _f(10, "closed loop: re-planning period [steps at 10 Hz], a multiple of the steps per waypoint",
+                           ge=1)
 
 
 @dataclass(frozen=True)
@@ -244,12 +207,6 @@ class EvalConfig(Section):
     samples: int = _f(0, "also score this many plans per scene sampled at rl.temperature, open loop (0 = none)", ge=0)
     greedy: bool = _f(True, "decode greedily (false: sample at rl.temperature)")
     median: bool = _f(True, "greedy decoding picks each number at the weighted median of its values, not at its mode (built-in backend, with the grammar)")
-
-
-SECTION_NAMES = {"DataConfig": "data", "RasterConfig": "raster", "PromptConfig": "prompt",
-                 "TrajectoryConfig": "trajectory", "TokenizerConfig": "tokenizer", "ModelConfig": "model",
-                 "SFTConfig": "sft", "RewardConfig": "reward", "RLConfig": "rl", "TransportConfig": "transport",
-                 "ActorConfig": "actor", "EvalConfig": "eval"}
 
 
 @dataclass(frozen=True)

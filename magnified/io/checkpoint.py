@@ -72,12 +72,6 @@ def latest_checkpoint(run_dir: str | Path) -> Path | None:
     return None
 
 
-def has_checkpoints(run_dir: str | Path) -> bool:
-    """Whether RUN/checkpoints holds any step directory, finished or not."""
-    root = Path(run_dir) / "checkpoints"
-    return root.is_dir() and any(STEP_DIR.match(p.name) for p in root.iterdir())
-
-
 # ----------------------------------------------------------------------------- checksums
 
 

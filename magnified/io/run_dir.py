@@ -7,7 +7,7 @@ import os
 import time
 from pathlib import Path
 
-from magnified.io.checkpoint import CheckpointError, has_checkpoints, latest_checkpoint
+from magnified.io.checkpoint import CheckpointError, latest_checkpoint
 
 LOCK_FILE = ".lock"  # RUN/.lock: holds the pid of the learner that has the run; flock'ed while it lives
 
@@ -75,7 +75,7 @@ def claim_run_dir(run_dir: str | Path, resume: bool, overwrite: bool) -> RunLock
             raise CheckpointError("--resume and --overwrite contradict each other: pick one")
         if resume and latest_checkpoint(run) is None:
             raise CheckpointError(f"--resume: no checkpoint under {run / 'checkpoints'}; run without --resume to start")
-        if not resume and has_checkpoints(run) and not overwrite:
+        if not resume and latest_checkpoint(run) is not None and not overwrite:
             raise CheckpointError(f"{run} already holds a run with checkpoints: add --resume to go on with it, "
                                   f"or --overwrite to move it aside and start over")
         if overwrite and any(e.name != LOCK_FILE for e in run.iterdir()):

@@ -140,14 +140,17 @@ class ReplanTrace:
 
 
 def replan_loop(world: World, planner: Planner, settings: EvalSettings, timing: Timing, seed: int,
-                keep: int = 0) -> ReplanTrace:
+                keep: int = 0, on_plan=None) -> ReplanTrace:
     """Plan every K steps from what the world shows, execute K steps, until the horizon; one batched
-    planner call per re-plan. The t0 plan is also the open-loop plan, so K = horizon is open loop."""
+    planner call per re-plan. The t0 plan is also the open-loop plan, so K = horizon is open loop.
+    on_plan(step, scenes, results), if given, sees every re-plan's observations and plans."""
     h, k = settings.horizon_steps, settings.replan_every
     trace = None
     for step_i in range(0, h, k):
         scenes = world.observe(planner.uses_log, step_i)
         results = call_planner(planner, scenes, seed + 7919 * step_i, timing)
+        if on_plan is not None:
+            on_plan(step_i, scenes, results)
         plans = [plan_to_world(r, sc, settings) for r, sc in zip(results, scenes)]
         failed = np.array([0.0 if r.parse_ok else 1.0 for r in results])
         if trace is None:

@@ -7,11 +7,14 @@ import signal
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
+from magnified.config import load_config
+from magnified.inputs.codec import upsample
 from magnified.io.archive import iter_archive
 from magnified.io.checkpoint import latest_checkpoint, read_state
-from tests.processes import (ROOT, actor_children, env, finish, free_port, make_tiny_run, start_actors,
+from tests.processes import (ROOT, TINY, actor_children, env, finish, free_port, make_tiny_run, start_actors,
                              start_learner, stop, wait_for)
 
 
@@ -47,6 +50,39 @@ def test_learner_and_two_actors_train_and_archive(tiny_run, tmp_path):
     state = read_state(latest_checkpoint(out))
     assert state["step"] == 10 and state["policy_version"] == 10
     assert list((out / "tb").glob("events.out.tfevents.*")), "TensorBoard events written"
+
+
+def test_closed_loop_learner_and_two_actors(tiny_run, tmp_path):
+    """actor.mode = closed_loop over Zenoh: every archived rollout is one re-plan of a simulated drive, and
+    its executed segment is what the simulator drove (waypoint dynamics follow the plan exactly)."""
+    root, init = tiny_run
+    port = free_port()
+    out = tmp_path / "rlft"
+    closed = ["--set", "actor.mode=closed_loop", "--set", "actor.scenes_per_batch=1"]
+    learner = start_learner(root, init, out, port, 4, "--set", "rl.min_actors=2")
+    actors = start_actors(root, port, 2, *closed)
+    try:
+        log = finish(learner, 240)
+        assert learner.returncode == 0, log[-3000:]
+        finish(actors, 60)
+    finally:
+        stop(learner), stop(actors)
+    rollouts = list(iter_archive(out / "rollouts"))
+    assert len({r.actor_id for r in rollouts}) == 2 and all(r.mode == "closed_loop" for r in rollouts)
+    drives: dict[str, list] = {}
+    for r in rollouts:
+        drives.setdefault(r.episode_id, []).append(r)
+    whole = [d for d in drives.values() if len(d) == 8]
+    assert whole, "at least one whole drive (80 steps, a re-plan every 10) was trained on"
+    for drive in whole:
+        assert sorted(r.replan_index for r in drive) == list(range(8))
+        assert sorted(r.time_index - drive[0].time_index + 10 * drive[0].replan_index for r in drive) == \
+            [10 * i for i in range(8)]
+    traj = load_config(TINY).trajectory
+    for r in rollouts:
+        assert r.executed_xy.shape == (10, 2)
+        if r.parse_ok:
+            np.testing.assert_allclose(r.executed_xy, upsample(r.waypoints, traj.output_hz, traj.sim_hz)[:10], atol=1e-3)
 
 
 def test_actor_kill_restart_learner_and_junk_messages(tiny_run, tmp_path):

@@ -1,0 +1,141 @@
+"""Closed-loop rollouts (actor.mode = closed_loop): each scene is driven in the simulator through the one
+re-plan loop, a plan sampled at every re-plan, and every plan becomes a rollout scored on what was executed.
+
+For the plan made at re-plan r (step t_r), executed for n_r steps until the next re-plan:
+- the tokens of its waypoints driven before the next re-plan get those waypoints' costs (overlap and
+  off-road of the executed ego box against the agents as simulated);
+- the rest of the drive's cost comes back as the return to go G_r = sum_{j > r} gamma_replan^(j - r) C_j,
+  where C_j is segment j's summed reward, added on the token of the plan's last executed waypoint.
+The plans made at t0 for the samples of one scene start from the same state, so they share a group id (the
+group baseline); later re-plans are groups of one.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from magnified.config import Config
+from magnified.io.rollout import RolloutData
+from magnified.metrics.planning import PlanCosts
+from magnified.policy.base import PlanResult
+from magnified.rl.rewards import Reward, waypoint_costs
+from magnified.rl.scoring import ScoredPlan, collect_rollouts, steps_per_waypoint, to_rollout
+from magnified.types.route import with_route
+from magnified.types.scene import Scene
+from sim import simulator
+from sim.eval.closed_loop import EvalSettings, LogReplayWorld, Timing, replan_loop
+from sim.eval.results import closed_loop_record, executed_boxes
+from sim.eval.samples import sampling_planner
+
+
+def closed_loop_settings(cfg: Config, seed: int) -> EvalSettings:
+    """The re-plan loop an actor drives: actor.replan_every, actor.agents, eval.dynamics."""
+    s = steps_per_waypoint(cfg)
+    if cfg.actor.replan_every % s:
+        raise ValueError(f"actor.replan_every = {cfg.actor.replan_every} must be a multiple of the {s} steps per "
+                         f"waypoint, so a re-plan falls between waypoints")
+    return EvalSettings(cfg.actor.replan_every, cfg.actor.agents, cfg.eval.dynamics, simulator.HORIZON_STEPS,
+                        cfg.trajectory.sim_hz, seed)
+
+
+def segment_costs(costs: PlanCosts, start: int, num_waypoints: int, s: int) -> PlanCosts:
+    """The executed drive's per-step costs (1, H) cut to the `num_waypoints` waypoints from step `start`."""
+    sl = slice(start, start + num_waypoints * s)
+    return PlanCosts(**{f.name: getattr(costs, f.name)[:, sl] for f in dataclasses.fields(PlanCosts)})
+
+
+def score_segment(plan: PlanResult, costs: PlanCosts, start: int, executed: int, reward: Reward,
+                  cfg: Config) -> ScoredPlan:
+    """A plan's token rewards from the costs of its waypoints executed from step `start` for `executed`
+    steps; terms["executed"] is their summed reward (the segment's C_r, without the parse penalty)."""
+    s = steps_per_waypoint(cfg)
+    num_exec = executed // s
+    seg = segment_costs(costs, start, num_exec, s)
+    wc = waypoint_costs(seg, 0, s)
+    terms = reward.waypoint_rewards(wc)
+    k = plan.num_parsed
+    kk = min(k, num_exec)  # executed waypoints the plan wrote
+    missing = cfg.trajectory.num_waypoints - k
+    rewards = reward.token_rewards(terms.total[:kk], plan.alignment.waypoint_token[:kk], len(plan.tokens),
+                                   plan.alignment.failure_token, missing_waypoints=missing)
+    overlap, offroad = np.zeros(k, np.int32), np.zeros(k, bool)  # beyond the executed waypoints: not observed
+    overlap[:kk], offroad[:kk] = wc.overlap[:kk], wc.offroad[:kk]
+    summed = {name: float(v[:kk].sum()) for name, v in terms.terms.items()}
+    summed["executed"] = float(terms.total[:num_exec].sum())
+    if plan.alignment.failure_token is not None:
+        summed["parse_failure"] = -reward.parse_failure_penalty * max(1, missing)
+    return ScoredPlan(token_rewards=rewards, overlap=overlap, offroad=offroad, terms=summed, costs=seg)
+
+
+def with_return_to_go(scored: ScoredPlan, plan: PlanResult, g: float, executed_waypoints: int,
+                      level: str) -> ScoredPlan:
+    """`scored` with g added on the token of the plan's last executed waypoint (the last token when it wrote
+    none of them, or at level "sequence")."""
+    kk = min(plan.num_parsed, executed_waypoints)
+    rewards = scored.token_rewards.copy()
+    last = int(plan.alignment.waypoint_token[kk - 1]) if kk > 0 and level == "token" else len(plan.tokens) - 1
+    rewards[last] += np.float32(g)
+    return dataclasses.replace(scored, token_rewards=rewards, terms={**scored.terms, "return_to_go": float(g)})
+
+
+def returns_to_go(segment_rewards: list[float], gamma: float) -> list[float]:
+    """G_r = sum_{j > r} gamma^(j - r) C_j for each segment r."""
+    out, g = [0.0] * len(segment_rewards), 0.0
+    for r in range(len(segment_rewards) - 1, -1, -1):
+        out[r] = g
+        g = gamma * (segment_rewards[r] + g)
+    return out
+
+
+def collect_closed_loop_rollouts(planner, reward: Reward, scenes: list[Scene], *, samples_per_scene: int, run: str,
+                                 actor_id: str, policy_version: int, seed: int, batch_index: int = 0,
+                                 cfg: Config | None = None) -> list[RolloutData]:
+    """Drive `samples_per_scene` copies of each scene in closed loop with the planner sampling at
+    rl.temperature; one rollout per plan, scored on the executed states (see the module docstring).
+    cfg (default: the planner's) gives the loop (actor.*), the trajectory and rl.gamma_replan."""
+    cfg = cfg or planner.cfg
+    settings = closed_loop_settings(cfg, seed)
+    drives = [with_route(sc) for sc in scenes for _ in range(samples_per_scene)]
+    world = LogReplayWorld(drives, settings)
+    seen: list[tuple[int, list[Scene], list[PlanResult]]] = []
+    replan_loop(world, sampling_planner(planner), settings, Timing(), seed * 1_000_003 + batch_index,
+                on_plan=lambda step, obs, results: seen.append((step, obs, results)))
+    h, out = settings.horizon_steps, []
+    spans = [(step, min(settings.replan_every, h - step)) for step, _, _ in seen]
+    for i, state in enumerate(world.states):
+        costs = closed_loop_record(state, 0.0, world.dt).costs  # (1, H) on the executed states
+        ego_xy = executed_boxes(state)[0]  # (H, 2) world frame
+        scored = [score_segment(results[i], costs, step, n, reward, cfg) for (_, _, results), (step, n)
+                  in zip(seen, spans)]
+        togo = returns_to_go([p.terms["executed"] for p in scored], cfg.rl.gamma_replan)
+        episode = f"{actor_id}:{batch_index}:{i // samples_per_scene}:{i % samples_per_scene}"
+        for r, ((step, obs, results), (_, n)) in enumerate(zip(seen, spans)):
+            scene, plan = obs[i], results[i]
+            with_g = with_return_to_go(scored[r], plan, togo[r], n // steps_per_waypoint(cfg), reward.cfg.level)
+            rollout = to_rollout(scene.in_ego_frame(), plan, with_g, run=run, actor_id=actor_id, policy_version=policy_version, seed=seed,
+                                 group_id=(f"{actor_id}:{batch_index}:{i // samples_per_scene}" if r == 0
+                                           else f"{episode}:{r}"))
+            out.append(dataclasses.replace(rollout, mode="closed_loop", episode_id=episode, replan_index=r,
+                                           executed_xy=scene.ego_frame().to_local(ego_xy[step:step + n])))
+    return out
+
+
+def rollouts_per_scene(cfg: Config) -> int:
+    """Rollouts one scene gives: its samples, times the re-plans of a drive in closed loop."""
+    replans = -(-simulator.HORIZON_STEPS // cfg.actor.replan_every) if cfg.actor.mode == "closed_loop" else 1
+    return max(1, cfg.actor.samples_per_scene) * replans
+
+
+def collect(planner, reward: Reward, scenes: list[Scene], cfg: Config, *, run: str, actor_id: str,
+            policy_version: int, seed: int, generator=None, batch_index: int = 0) -> list[RolloutData]:
+    """The rollouts of cfg.actor.mode for `scenes`, cfg.actor.samples_per_scene samples each: the one entry
+    the actor processes and the serial learner share."""
+    if cfg.actor.mode == "closed_loop":
+        return collect_closed_loop_rollouts(planner, reward, scenes, samples_per_scene=cfg.actor.samples_per_scene,
+                                            run=run, actor_id=actor_id, policy_version=policy_version, seed=seed,
+                                            batch_index=batch_index, cfg=dataclasses.replace(planner.cfg,
+                                                                                             actor=cfg.actor))
+    return collect_rollouts(planner, reward, scenes, samples_per_scene=cfg.actor.samples_per_scene, run=run,
+                            actor_id=actor_id, policy_version=policy_version, seed=seed, generator=generator,
+                            batch_index=batch_index)

@@ -1,0 +1,75 @@
+"""Closed-loop rollouts: each plan's executed segment, its costs on the executed states and the return to go."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from magnified.config import load_config
+from magnified.inputs.codec import encode_plan, upsample
+from magnified.inputs.tokenizer import build_tokenizer
+from magnified.io.rollout import RolloutData, RolloutLimits
+from magnified.policy.planner import ModelPlanner
+from magnified.rl.rewards import Reward
+from sim.rollouts import collect_closed_loop_rollouts, returns_to_go
+from tests.fixtures import scene_with_overlap_at, straight_road_scene
+from tests.magnified.policy.test_planner import ScriptedPolicy
+
+STRAIGHT = np.stack([np.arange(1, 17) * 5.0, np.zeros(16)], axis=1)  # 10 m/s along the lane, ego frame
+
+
+@pytest.fixture
+def planner():
+    cfg = load_config(None, ["actor.mode=closed_loop", "actor.replan_every=10", "rl.gamma_replan=0.5"])
+    tok = build_tokenizer(cfg.tokenizer)
+    return ModelPlanner(ScriptedPolicy(tok, encode_plan(STRAIGHT)), tok, cfg)
+
+
+def collect(planner, scenes, samples=2):
+    return collect_closed_loop_rollouts(planner, Reward(planner.cfg.reward), scenes, samples_per_scene=samples,
+                                        run="r", actor_id="a0", policy_version=3, seed=1, batch_index=7)
+
+
+def test_every_plan_is_a_rollout_of_its_executed_segment(planner):
+    rollouts = collect(planner, [straight_road_scene()])
+    assert len(rollouts) == 2 * 8  # 2 drives x 80 steps / 10 per re-plan
+    for sample in range(2):
+        drive = [r for r in rollouts if r.episode_id == f"a0:7:0:{sample}"]
+        assert [r.replan_index for r in drive] == list(range(8))
+        assert [r.time_index for r in drive] == [10 + 10 * i for i in range(8)]
+        for r in drive:
+            assert r.mode == "closed_loop" and r.executed_xy.shape == (10, 2)
+            # Waypoint dynamics drive the plan exactly: the executed path is the plan's first second, and
+            # it starts where the ego stood at the re-plan (the rollout's frame).
+            np.testing.assert_allclose(r.executed_xy, upsample(r.waypoints, 2.0, 10.0)[:10], atol=1e-3)
+            assert not r.overlap_counts.any() and not r.offroad.any() and np.all(r.token_rewards == 0)
+    first = [r for r in rollouts if r.replan_index == 0]
+    assert first[0].group_id == first[1].group_id == "a0:7:0"  # the t0 plans start from one state
+    assert len({r.group_id for r in rollouts if r.replan_index > 0}) == 2 * 7  # later re-plans: groups of one
+    back = RolloutData.from_proto(rollouts[5].to_proto(), RolloutLimits())
+    assert back.equals(rollouts[5])
+
+
+def test_costs_land_on_the_executed_segment_and_come_back_as_return_to_go(planner):
+    rollouts = collect(planner, [scene_with_overlap_at(t=25)], samples=1)  # parked car hit from step 25
+    executed = [r.reward_terms["executed"] for r in rollouts]
+    assert executed[0] == executed[1] == 0 and executed[2] < 0, executed
+    hit = rollouts[2]
+    assert hit.overlap_counts[:2].any() and not hit.overlap_counts[2:].any()  # only executed waypoints count
+    g = returns_to_go(executed, planner.cfg.rl.gamma_replan)
+    assert g[-1] == 0 and g[0] == pytest.approx(0.5 * g[1]) and g[1] == pytest.approx(0.5 * (executed[2] + g[2]))
+    assert g[1] < 0  # the cost of hitting the car reaches the plans that drove towards it
+    for r, gr in zip(rollouts, g):
+        assert r.reward_terms["return_to_go"] == pytest.approx(gr, abs=1e-6)
+        assert r.token_rewards.sum() == pytest.approx(r.reward_terms["executed"] + gr, abs=1e-5)
+    for r in rollouts[:2]:  # no cost of their own: the return to go sits alone on the last executed waypoint
+        assert r.token_rewards[r.waypoint_token_ends[1]] == pytest.approx(r.reward_terms["return_to_go"])
+        assert np.count_nonzero(r.token_rewards) == 1
+
+
+def test_replan_every_must_fall_between_waypoints(planner):
+    cfg = dataclasses.replace(planner.cfg, actor=dataclasses.replace(planner.cfg.actor, replan_every=7))
+    with pytest.raises(ValueError, match="multiple"):
+        collect_closed_loop_rollouts(planner, Reward(cfg.reward), [straight_road_scene()], samples_per_scene=1,
+                                     run="r", actor_id="a", policy_version=0, seed=0, cfg=cfg)
