@@ -9,6 +9,7 @@ from learner.sft import main as sft_main
 from magnified.io.checkpoint import CheckpointError
 from magnified.io.checkpoint import latest_checkpoint
 import learner.rlft
+from learner.distributed import check_world_size
 
 SFT_RUN = "runs/sft"
 NO_SFT_CHECKPOINT = f"""no SFT checkpoint under {SFT_RUN}/checkpoints, and RLFT starts from one. Make one first:
@@ -41,6 +42,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         cfg = config_from_args(args)
+        check_world_size(cfg, args.stage)  # under torchrun, each rank takes an equal share of every batch
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -24,6 +24,7 @@ from magnified.io.rollout import RolloutLimits
 from magnified.transport.endpoints import LearnerEndpoint
 from magnified.transport.session import open_session
 from learner.serial import SerialEndpoint
+from learner.distributed import SINGLE, DataParallel, resuming
 from sim.scenes.womd import SceneDataset
 
 log = logging.getLogger("learner")
@@ -82,7 +83,8 @@ class StalenessFilter:
 class RLFTWorker:
     """Event loop around RLFTLearner: intake, staleness, update, weight sync, logs, checkpoints."""
 
-    def __init__(self, cfg: Config, init: Path, out: Path, resume: bool, max_steps: int | None):
+    def __init__(self, cfg: Config, init: Path, out: Path, resume: bool, max_steps: int | None,
+                 dp: DataParallel = SINGLE):
         self.out = out
         self.run = cfg.transport.run or out.name
         resume_from = latest_checkpoint(out) if resume else None
@@ -103,6 +105,8 @@ class RLFTWorker:
         self.learner = RLFTLearner(policy, frozen_copy(reference), self.cfg, step=step)
         if resume_from is not None and (Path(resume_from) / "optimizer.safetensors").exists():
             load_optimizer_state(resume_from, self.learner.optimizer)
+        self.dp = dp  # under torchrun, rank 0's batches are split over every rank's DDP replica
+        dp.wrap_learner(self.learner)
         self.max_steps = max_steps or self.cfg.rl.steps
         self.staleness = StalenessFilter(self.cfg.rl.max_policy_lag)
         self.stop_requested = False
@@ -151,7 +155,7 @@ class RLFTWorker:
             self.actors_seen.update(r.actor_id for r in rollouts)
             lags = [self.version - r.policy_version for r in rollouts]
             trained = shuffle_rewards(rollouts, self.shuffle_rng) if self.cfg.reward.shuffle else rollouts
-            stats = self.learner.step(rollouts_to_batch(trained, self.tokenizer.pad_id))
+            stats = self.dp.update(self.learner, rollouts_to_batch(trained, self.tokenizer.pad_id))
             synced = self.step % self.cfg.rl.sync_every == 0
             if synced:
                 self.version += 1
@@ -172,6 +176,7 @@ class RLFTWorker:
             self.save()
         log.info("trained %d steps in %.0f s on %d rollouts from %d actors", self.step, time.monotonic() - started,
                  self.rollouts_seen, len(self.actors_seen))
+        self.dp.finish()  # the other ranks stop too
 
     def wait_for_actors(self, endpoint) -> None:
         """Hold the first step until rl.min_actors actors are live (their rollouts queue up meanwhile)."""
@@ -232,8 +237,13 @@ def main(args, cli_cfg: Config) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s", datefmt="%H:%M:%S")
     out = Path(args.out or "runs/rlft")
     torch.manual_seed(cli_cfg.rl.seed)  # the fresh value head's initialisation
-    worker = RLFTWorker(cli_cfg, find_init(getattr(args, "init", None)), out, bool(args.resume), args.max_steps)
+    dp = DataParallel.start()
+    worker = RLFTWorker(cli_cfg, find_init(getattr(args, "init", None)), out, resuming(bool(args.resume), out),
+                        args.max_steps, dp=dp)
     torch.manual_seed(worker.cfg.rl.seed + worker.step)
+    if not dp.is_main:  # rank 0 alone serves the actors; Ctrl-C reaches it, and it stops the others
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        return dp.follow(worker.learner)
 
     def _stop(signum, frame):
         log.info("signal %d: checkpointing and stopping", signum)

@@ -29,8 +29,7 @@ from magnified.policy.planner import ModelPlanner
 from magnified.inputs.codec import upsample
 from sim.eval.baselines import ConstantVelocityPlanner
 from sim.scenes.womd import SceneDataset
-
-EVAL_KEYS = ("ade_3s", "ade_5s", "ade_8s", "fde_3s", "fde_5s", "fde_8s", "parse_failure_rate")
+from learner.distributed import SINGLE, DataParallel, TeacherForced, resuming
 
 
 def lr_at(step: int, sft: SFTConfig) -> float:
@@ -94,18 +93,19 @@ def jittered(scene: Scene, rng: np.random.Generator, jitter: int) -> Scene:
 
 
 class BatchPositions(torch.utils.data.Sampler):
-    """Yields num_batches lists of consecutive sample positions, starting at `start`."""
+    """Yields num_batches lists of consecutive sample positions from `start`: of each, rank `rank`'s share of `world`."""
 
-    def __init__(self, start: int, batch_size: int, num_batches: int):
+    def __init__(self, start: int, batch_size: int, num_batches: int, rank: int = 0, world: int = 1):
         self.start, self.batch_size, self.num_batches = start, batch_size, num_batches
+        self.share, self.rank = batch_size // world, rank
 
     def __len__(self) -> int:
         return self.num_batches
 
     def __iter__(self):
         for b in range(self.num_batches):
-            first = self.start + b * self.batch_size
-            yield list(range(first, first + self.batch_size))
+            first = self.start + b * self.batch_size + self.rank * self.share
+            yield list(range(first, first + self.share))
 
 
 class Collate:
@@ -130,15 +130,13 @@ def configure_threads(num_workers: int) -> int:
     return torch.get_num_threads()
 
 
-def make_loader(data: SFTData, start: int, batch_size: int, num_batches: int, num_workers: int):
+def make_loader(data: SFTData, start: int, batch_size: int, num_batches: int, num_workers: int, rank: int = 0,
+                world: int = 1):
     return torch.utils.data.DataLoader(
-        data, batch_sampler=BatchPositions(start, batch_size, num_batches), collate_fn=Collate(data.tokenizer.pad_id),
+        data, batch_sampler=BatchPositions(start, batch_size, num_batches, rank, world),
+        collate_fn=Collate(data.tokenizer.pad_id),
         num_workers=num_workers, worker_init_fn=_worker_init if num_workers else None,
         prefetch_factor=4 if num_workers else None)
-
-
-def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
-    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
 
 # ----------------------------------------------------------------------------- open-loop eval
@@ -249,11 +247,10 @@ def _load_eval_scenes(glob: str, cfg: Config) -> list[Scene]:
 
 def train_sft(cfg: Config, scenes_glob: str, out_dir: str | Path, eval_glob: str | None = None,
               resume: bool = False, max_steps: int | None = None, init: str | None = None,
-              progress: bool = True) -> SFTResult:
-    """Run (or resume) SFT, writing RUN/checkpoints/step_NNNNNNN/ and RUN/tb; returns an SFTResult."""
-    from torch.utils.tensorboard import SummaryWriter
+              progress: bool = True, dp: DataParallel = SINGLE) -> SFTResult:
+    """Run (or resume) SFT, writing RUN/checkpoints/step_NNNNNNN/ and RUN/tb; returns an SFTResult.
+    Under torchrun (dp), each rank trains on its share of every batch, and rank 0 alone writes."""
     from tqdm import tqdm
-
 
     t_start = time.time()
     out = Path(out_dir)
@@ -293,13 +290,17 @@ def train_sft(cfg: Config, scenes_glob: str, out_dir: str | Path, eval_glob: str
     last = min(sft.steps, max_steps) if max_steps is not None else sft.steps
     data = SFTData(SceneDataset(scenes_glob, skip_bad=cfg.data.skip_bad_records), cfg, tokenizer)
     eval_scenes = _load_eval_scenes(eval_glob if eval_glob is not None else cfg.data.eval_glob, cfg)
-    loader = make_loader(data, state["samples_seen"], sft.batch_size, max(last - state["step"], 0), sft.num_workers)
-    writer = SummaryWriter(str(out / "tb"), purge_step=state["step"] + 1 if state["step"] else None)
+    loader = make_loader(data, state["samples_seen"], sft.batch_size, max(last - state["step"], 0), sft.num_workers,
+                         dp.rank, dp.world)
+    writer = dp.summary_writer(out / "tb", purge_step=state["step"] + 1 if state["step"] else None)
+    train_forward = dp.wrap(TeacherForced(policy))  # plain cross-entropy; the grammar acts when decoding
     result = SFTResult(step=state["step"], checkpoint=resume_from)
     autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda")
     bar = tqdm(total=last, initial=state["step"], desc="sft", disable=not progress, mininterval=1.0, file=sys.stderr)
 
     def checkpoint() -> None:
+        if not dp.is_main:
+            return
         st = {"step": state["step"], "policy_version": state["step"], "stage": "sft", "ema_decay": ema_decay(cfg),
               "data_position": {"samples_seen": state["samples_seen"], "num_scenes": data.num_scenes,
                                 "seed": sft.seed}, "lr": lr_at(max(state["step"], 1), sft)}
@@ -325,11 +326,10 @@ def train_sft(cfg: Config, scenes_glob: str, out_dir: str | Path, eval_glob: str
             lr = lr_at(step, sft)
             for group in optimizer.param_groups:
                 group["lr"] = lr
-            batch = to_device(batch, device)
+            batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
             with autocast:
-                fwd = policy(batch["images"], batch["prompt_ids"], batch["prompt_mask"], batch["target_ids"],
-                             constrained=False)  # plain cross-entropy; the grammar acts when decoding
-                loss = sft_loss(fwd.logits, batch["target_ids"], batch["target_mask"])
+                logits = train_forward(batch["images"], batch["prompt_ids"], batch["prompt_mask"], batch["target_ids"])
+                loss = sft_loss(logits, batch["target_ids"], batch["target_mask"]) * dp.token_share(batch["target_mask"])
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), sft.grad_clip)
@@ -337,7 +337,7 @@ def train_sft(cfg: Config, scenes_glob: str, out_dir: str | Path, eval_glob: str
             if average is not None:
                 average.update(policy, step)
             state["step"], state["samples_seen"] = step, state["samples_seen"] + sft.batch_size
-            loss_value = float(loss.detach())
+            loss_value = float(dp.mean(loss.detach()))
             result.losses.append(loss_value)
             writer.add_scalar("train/loss", loss_value, step)
             writer.add_scalar("train/lr", lr, step)
@@ -374,10 +374,15 @@ def summary(result: SFTResult) -> dict[str, Any]:
 
 
 def main(args: Any, cfg: Config) -> int:
-    """The SFT stage behind `python -m learner --stage sft`."""
+    """The SFT stage behind `python -m learner --stage sft` (under torchrun: data-parallel)."""
+    dp = DataParallel.start()  # rank 0 alone evaluates (others get no eval scenes) and shows progress
     result = train_sft(cfg, args.scenes or cfg.data.train_glob, args.out or "runs/sft",
-                       eval_glob=args.eval_scenes if args.eval_scenes is not None else cfg.data.eval_glob,
-                       resume=args.resume, max_steps=args.max_steps, init=args.init)
+                       eval_glob=(args.eval_scenes if args.eval_scenes is not None else cfg.data.eval_glob) if dp.is_main
+                       else "", resume=resuming(args.resume, args.out or "runs/sft"), max_steps=args.max_steps,
+                       init=args.init, progress=dp.is_main, dp=dp)
+    dp.close()
+    if not dp.is_main:
+        return 0
     info = summary(result)
     out = Path(args.out or "runs/sft")
     (out / "sft_summary.json").write_text(json.dumps(info, indent=2))

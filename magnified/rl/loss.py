@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import torch
 import torch.nn.functional as F
@@ -30,6 +31,16 @@ class RLLoss:
 
     def scalars(self) -> dict[str, float]:
         return {k: float(v.detach()) if isinstance(v, torch.Tensor) else float(v) for k, v in self.__dict__.items()}
+
+
+class Rows(Protocol):
+    """This process's rows of a batch that data-parallel ranks share (learner/distributed.py)."""
+
+    def whole(self, x: torch.Tensor | None) -> torch.Tensor | None:
+        """(b, ...) this rank's rows -> (B, ...) every rank's rows, in rank order."""
+
+    def mine(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, ...) -> (b, ...) this rank's rows."""
 
 
 def rewards_to_go(rewards: torch.Tensor, mask: torch.Tensor, gamma: float) -> torch.Tensor:
@@ -89,6 +100,27 @@ def sequence_level(rewards: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return last * total[:, None]
 
 
+def advantages(returns: torch.Tensor, values: torch.Tensor, mask: torch.Tensor, group: torch.Tensor | None,
+               waypoint_ends: torch.Tensor | None, waypoint_ends_valid: torch.Tensor | None, *, baseline: str,
+               advantage_norm: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """(raw, normalised) advantages (B, L) from returns-to-go and detached values (B, L) (see rl_loss)."""
+    if baseline == "group":
+        adv_raw = group_advantages(returns, mask, group, waypoint_ends, waypoint_ends_valid)  # (B, L)
+    elif baseline == "value":
+        adv_raw = (returns - values) * mask.float()  # (B, L)
+    else:
+        raise ValueError(f"unknown baseline {baseline!r}: use value or group")
+    if advantage_norm == "batch":
+        adv = normalise(adv_raw, mask)  # (B, L)
+    elif advantage_norm == "group":
+        adv = group_normalise(adv_raw, mask, group)  # (B, L)
+    elif advantage_norm == "none":
+        adv = adv_raw
+    else:
+        raise ValueError(f"unknown advantage_norm {advantage_norm!r}: use batch, none or group")
+    return adv_raw, adv
+
+
 def rl_loss(
     logits: torch.Tensor,
     ref_logits: torch.Tensor,
@@ -109,6 +141,7 @@ def rl_loss(
     group: torch.Tensor | None = None,
     waypoint_ends: torch.Tensor | None = None,
     waypoint_ends_valid: torch.Tensor | None = None,
+    rows: Rows | None = None,
 ) -> RLLoss:
     """The loss of docs/design.md.
 
@@ -121,6 +154,9 @@ def rl_loss(
     pi_ref / T, the distributions the actors sample from
     baseline: value (A = Q - V) | group (leave-one-out per waypoint over each group, magnified.rl.advantages;
     needs group (B,), waypoint_ends (B, K), waypoint_ends_valid (B, K)); advantage_norm: batch | none | group
+    rows: the batch is this rank's equal share of a data-parallel batch: the advantages come from the whole
+    batch (whitening and group baselines span it), and the terms' sums over this share, divided by its size
+    and averaged over the ranks (as DDP averages gradients), are the whole batch's
     """
     if not temperature > 0:
         raise ValueError(f"temperature must be > 0, not {temperature}")
@@ -130,20 +166,13 @@ def rl_loss(
     logp, logp_all = token_logprobs(logits, actions)  # (B, L), (B, L, V)
 
     returns = rewards_to_go(rewards.float(), mask, gamma)  # (B, L)
-    if baseline == "group":
-        adv_raw = group_advantages(returns, mask, group, waypoint_ends, waypoint_ends_valid)  # (B, L)
-    elif baseline == "value":
-        adv_raw = (returns - values.detach().float()) * maskf  # (B, L)
-    else:
-        raise ValueError(f"unknown baseline {baseline!r}: use value or group")
-    if advantage_norm == "batch":
-        adv = normalise(adv_raw, mask)  # (B, L)
-    elif advantage_norm == "group":
-        adv = group_normalise(adv_raw, mask, group)  # (B, L)
-    elif advantage_norm == "none":
-        adv = adv_raw
-    else:
-        raise ValueError(f"unknown advantage_norm {advantage_norm!r}: use batch, none or group")
+    if rows is None:
+        adv_raw, adv = advantages(returns, values.detach().float(), mask, group, waypoint_ends, waypoint_ends_valid,
+                                  baseline=baseline, advantage_norm=advantage_norm)  # (B, L), (B, L)
+    else:  # whitening and group baselines span the whole batch: computed on it, then cut to this rank's rows
+        whole = [rows.whole(x) for x in (returns, values.detach().float(), mask, group, waypoint_ends,
+                                         waypoint_ends_valid)]
+        adv_raw, adv = (rows.mine(x) for x in advantages(*whole, baseline=baseline, advantage_norm=advantage_norm))
 
     weight = torch.ones_like(logp)
     if importance_clip > 0 and behaviour_logprobs is not None:

@@ -4,9 +4,10 @@ from __future__ import annotations
 import copy
 import time
 import torch
+from torch import nn
 
 from magnified.config import Config
-from magnified.rl.loss import rl_loss
+from magnified.rl.loss import Rows, rl_loss
 from magnified.rl.batch import RLBatch, rl_lr
 
 
@@ -29,6 +30,21 @@ def frozen_copy(policy: torch.nn.Module) -> torch.nn.Module:
     return ref
 
 
+class RLForward(nn.Module):
+    """The trained pass as one module (what DDP wraps): teacher-forced logits (B, L, V) and V_phi(s_t) (B, L).
+
+    V_phi reads detached decoder states: the value loss trains the head only, so its scale (returns of
+    several units) never swamps the policy gradient under one norm clip."""
+
+    def __init__(self, policy: nn.Module):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, images, prompt_ids, prompt_mask, actions) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self.policy(images, prompt_ids, prompt_mask, actions)
+        return out.logits, self.policy.value_head(out.hidden.detach()).squeeze(-1)  # (B, L, V), (B, L)
+
+
 class RLFTLearner:
     """One REINFORCE + value baseline + KL update per `step(batch)`; knows nothing of processes."""
 
@@ -42,9 +58,11 @@ class RLFTLearner:
         # learns at rl.value_lr from the first step, so the baseline is useful within a short budget.
         self.optimizer = torch.optim.AdamW([{"params": self.policy_params}, {"params": self.value_params}],
                                            lr=rl_lr(step, cfg), weight_decay=0.0)
+        self.train_forward: nn.Module = RLForward(policy)  # under torchrun, its DDP wrapper
 
-    def step(self, batch: RLBatch) -> dict[str, float]:
-        """Train on one batch; returns loss terms, grad norm, learning rate and the time split [s]."""
+    def step(self, batch: RLBatch, rows: Rows | None = None) -> dict[str, float]:
+        """Train on one batch (rows: it is this rank's share of a data-parallel batch, see rl_loss); returns
+        loss terms, grad norm, learning rate and the time split [s]."""
         cfg, dev = self.cfg, self.policy.device
         batch = batch.to(dev)
         lr = rl_lr(self.step_count, cfg)
@@ -52,21 +70,22 @@ class RLFTLearner:
         policy_group["lr"] = lr
         value_group["lr"] = cfg.rl.value_lr if cfg.rl.value_lr > 0 else lr
         self.policy.train()
+        # bf16 autocast for the HF backend on CUDA; the loss itself runs in float32
+        autocast = torch.autocast("cuda", dtype=torch.bfloat16,
+                                  enabled=dev.type == "cuda" and self.policy.backend == "hf")
         t0 = time.perf_counter()
-        with torch.no_grad():
+        with torch.no_grad(), autocast:
             ref_out = self.reference(batch.images, batch.prompt_ids, batch.prompt_mask, batch.actions)
         t1 = time.perf_counter()
-        out = self.policy(batch.images, batch.prompt_ids, batch.prompt_mask, batch.actions)
-        # V_phi reads detached decoder states: the value loss trains the head only, so its scale
-        # (returns of several units) never swamps the policy gradient under one norm clip.
-        values = self.policy.value_head(out.hidden.detach()).squeeze(-1)  # (B, L)
+        with autocast:
+            logits, values = self.train_forward(batch.images, batch.prompt_ids, batch.prompt_mask, batch.actions)
         t2 = time.perf_counter()
-        loss = rl_loss(out.logits, ref_out.logits, values, batch.actions, batch.rewards, batch.mask,
+        loss = rl_loss(logits, ref_out.logits, values, batch.actions, batch.rewards, batch.mask,
                        alpha=cfg.rl.alpha, gamma=cfg.rl.gamma, value_coef=cfg.rl.value_coef,
                        kl_estimator=cfg.rl.kl_estimator, behaviour_logprobs=batch.behaviour_logprobs,
                        importance_clip=cfg.rl.importance_clip, temperature=cfg.rl.temperature,
                        baseline=cfg.rl.baseline, advantage_norm=cfg.rl.advantage_norm, group=batch.group,
-                       waypoint_ends=batch.waypoint_ends, waypoint_ends_valid=batch.waypoint_ends_valid)
+                       waypoint_ends=batch.waypoint_ends, waypoint_ends_valid=batch.waypoint_ends_valid, rows=rows)
         t3 = time.perf_counter()
         self.optimizer.zero_grad(set_to_none=True)
         loss.total.backward()
