@@ -25,6 +25,27 @@ def env() -> dict:
 transport_args = loopback_args
 
 
+def make_pki(directory: Path) -> dict[str, str]:
+    """A self-signed CA, one certificate for localhost/127.0.0.1 signed by it, and a credentials file of users
+    learner, actor-a, actor-b, viewer (passwords lpw, apw, bpw, vpw); skips the test without openssl.
+    Returns the paths: ca, cert, key, users."""
+    if subprocess.run(["openssl", "version"], capture_output=True).returncode != 0:
+        pytest.skip("openssl is not available to make test certificates")
+    (directory / "san.cnf").write_text("[req]\ndistinguished_name = dn\n[dn]\n[ext]\n"
+                                       "subjectAltName = DNS:localhost, IP:127.0.0.1\nbasicConstraints = CA:FALSE\n"
+                                       "extendedKeyUsage = serverAuth, clientAuth\n")
+    steps = [["req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "2",
+              "-subj", "/CN=magnified-test-ca"],
+             ["req", "-newkey", "rsa:2048", "-nodes", "-keyout", "node.key", "-out", "node.csr", "-subj", "/CN=localhost"],
+             ["x509", "-req", "-in", "node.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-out",
+              "node.pem", "-days", "2", "-extfile", "san.cnf", "-extensions", "ext"]]
+    for step in steps:
+        subprocess.run(["openssl", *step], cwd=directory, check=True, capture_output=True)
+    (directory / "users.txt").write_text("learner:lpw\nactor-a:apw\nactor-b:bpw\nviewer:vpw\n")
+    return {k: str(directory / name) for k, name in
+            (("ca", "ca.pem"), ("cert", "node.pem"), ("key", "node.key"), ("users", "users.txt"))}
+
+
 def make_tiny_run(root: Path) -> tuple[Path, Path]:
     """Tiny train/eval scenes and a 2-step SFT checkpoint under root; returns (root, the checkpoint)."""
     for split, n, seed in (("train", 12, 1), ("eval", 4, 2)):

@@ -425,22 +425,12 @@ def test_a_stopped_actor_does_not_hold_up_status_to_the_others(workers):
 @pytest.fixture
 def pki(tmp_path):
     """A self-signed CA, one certificate for localhost/127.0.0.1 signed by it, and a credentials file."""
-    if subprocess.run(["openssl", "version"], capture_output=True).returncode != 0:
-        pytest.skip("openssl is not available to make test certificates")
-    (tmp_path / "san.cnf").write_text("[req]\ndistinguished_name = dn\n[dn]\n[ext]\n"
-                                      "subjectAltName = DNS:localhost, IP:127.0.0.1\nbasicConstraints = CA:FALSE\n"
-                                      "extendedKeyUsage = serverAuth, clientAuth\n")
-    steps = [["req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "2",
-              "-subj", "/CN=magnified-test-ca"],
-             ["req", "-newkey", "rsa:2048", "-nodes", "-keyout", "node.key", "-out", "node.csr", "-subj", "/CN=localhost"],
-             ["x509", "-req", "-in", "node.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-out",
-              "node.pem", "-days", "2", "-extfile", "san.cnf", "-extensions", "ext"]]
-    for step in steps:
-        subprocess.run(["openssl", *step], cwd=tmp_path, check=True, capture_output=True)
-    (tmp_path / "users.txt").write_text("learner:lpw\nactor-a:apw\nactor-b:bpw\nviewer:vpw\n")
-    tls = {"scheme": "tls", "host": "localhost", "tls_root_ca": str(tmp_path / "ca.pem"),
-           "tls_cert": str(tmp_path / "node.pem"), "tls_key": str(tmp_path / "node.key")}
-    return tls, str(tmp_path / "users.txt")
+    from tests.processes import make_pki  # here: the worker processes this file starts need none of it
+
+    paths = make_pki(tmp_path)
+    tls = {"scheme": "tls", "host": "localhost", "tls_root_ca": paths["ca"], "tls_cert": paths["cert"],
+           "tls_key": paths["key"]}
+    return tls, paths["users"]
 
 
 def _user(name, password):
