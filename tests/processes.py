@@ -29,7 +29,7 @@ def make_pki(directory: Path) -> dict[str, str]:
     """A self-signed CA, one certificate for localhost/127.0.0.1 signed by it, and a credentials file of users
     learner, actor-a, actor-b, viewer (passwords lpw, apw, bpw, vpw); skips the test without openssl.
     Returns the paths: ca, cert, key, users."""
-    if subprocess.run(["openssl", "version"], capture_output=True).returncode != 0:
+    if subprocess.run(["openssl", "version"], capture_output=True, check=False).returncode != 0:
         pytest.skip("openssl is not available to make test certificates")
     (directory / "san.cnf").write_text("[req]\ndistinguished_name = dn\n[dn]\n[ext]\n"
                                        "subjectAltName = DNS:localhost, IP:127.0.0.1\nbasicConstraints = CA:FALSE\n"

@@ -8,7 +8,17 @@ import sys
 import pytest
 
 from magnified.io.archive import iter_archive
-from tests.processes import TINY, Drained, finish, free_port, make_pki, make_tiny_run, read_progress, stop, wait_for
+from tests.processes import (
+    TINY,
+    Drained,
+    finish,
+    free_port,
+    make_pki,
+    make_tiny_run,
+    read_progress,
+    stop,
+    wait_for,
+)
 
 
 @pytest.fixture(scope="module")
