@@ -43,10 +43,19 @@ def check_world_size(cfg: Config, stage: str) -> None:
         raise ConfigError(f"{key} = {batch} does not split evenly over {world} ranks (torchrun --nproc-per-node)")
 
 
+def restart_count() -> int:
+    """How often torchrun's agent has restarted this job's ranks (--max-restarts); 0 for a plain process."""
+    return int(os.environ.get("TORCHELASTIC_RESTART_COUNT", "0"))
+
+
+def is_rank_zero() -> bool:
+    """True in a plain process and in torchrun's rank 0: the one process that owns the run directory."""
+    return int(os.environ.get("RANK", "0")) == 0
+
+
 def resuming(resume: bool, out: str | Path) -> bool:
     """--resume, or a torchrun restart (--max-restarts) of a job that has written a checkpoint."""
-    restarted = int(os.environ.get("TORCHELASTIC_RESTART_COUNT", "0")) > 0
-    return resume or (restarted and latest_checkpoint(out) is not None)
+    return resume or (restart_count() > 0 and latest_checkpoint(out) is not None)
 
 
 class NullWriter:
@@ -99,7 +108,11 @@ class DataParallel:
         else:
             device, backend = torch.device("cpu"), "gloo"
         if not dist.is_initialized():
-            dist.init_process_group(backend, timeout=COLLECTIVE_TIMEOUT)
+            # A restarted attempt (torchrun --max-restarts) can meet the dead attempt's addresses in the store
+            # (gloo then fails with "connection refused"): each attempt keeps its keys apart.
+            store, rank, world = next(dist.rendezvous("env://", timeout=COLLECTIVE_TIMEOUT))
+            store = dist.PrefixStore(f"magnified/attempt_{restart_count()}", store)
+            dist.init_process_group(backend, store=store, rank=rank, world_size=world, timeout=COLLECTIVE_TIMEOUT)
         return cls(rank=dist.get_rank(), world=dist.get_world_size(), device=device)
 
     def close(self) -> None:

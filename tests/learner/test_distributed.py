@@ -1,10 +1,12 @@
-"""Data-parallel learner: 2 gloo ranks under a real torchrun train to the weights 1 rank gets on the whole batch."""
+"""Data-parallel learner: 2 gloo ranks under a real torchrun train to the weights 1 rank gets on the whole batch,
+and a job whose rank dies is restarted by torchrun and resumes."""
 from __future__ import annotations
 
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
 
+import psutil
 import pytest
 import torch
 from safetensors.torch import load_file
@@ -13,8 +15,8 @@ import learner.__main__ as learner_main
 from learner.distributed import SINGLE, DataParallel, check_world_size
 from learner.sft import BatchPositions
 from magnified.config import ConfigError, load_config
-from magnified.io.checkpoint import latest_checkpoint
-from tests.processes import ROOT, TINY, env
+from magnified.io.checkpoint import latest_checkpoint, read_state
+from tests.processes import ROOT, TINY, Drained, env, finish, stop, wait_for
 
 ATOL = 1e-5  # fp32: the ranks sum their gradients in another order than one process does
 
@@ -101,3 +103,25 @@ def test_a_batch_that_does_not_split_over_the_ranks_is_an_error(monkeypatch, cap
     assert capsys.readouterr().err.startswith("error: sft.batch_size = 4 does not split evenly over 3 ranks")
     monkeypatch.setenv("WORLD_SIZE", "2")
     check_world_size(cfg, "sft")
+
+
+def test_a_dead_rank_takes_the_job_down_and_a_restart_resumes(sft_runs, tmp_path):
+    """kill -9 rank 1 mid-run: rank 0 fails in its next collective, torchrun (--max-restarts 1) starts both
+    ranks again, and they resume from the newest checkpoint to the end."""
+    out = tmp_path / "rl"
+    cmd = learner_cmd(2, "--stage", "rlft", "--serial", "--scenes", str(sft_runs / "train" / "*"), "--init",
+                      str(latest_checkpoint(sft_runs / "sft1")), "--out", str(out), "--max-steps", "12",
+                      "--set", "rl.steps=12")
+    cmd.insert(cmd.index("--standalone"), "--max-restarts=1")
+    job = Drained(cmd)
+    try:
+        wait_for(lambda: latest_checkpoint(out) is not None, 120, "the first checkpoint")
+        ranks = [p for p in psutil.Process(job.pid).children(recursive=True) if "learner" in p.cmdline()]
+        [rank1] = [p for p in ranks if p.environ().get("LOCAL_RANK") == "1"]
+        rank1.kill()
+        log = finish(job, 180)
+    finally:
+        stop(job)
+    assert job.returncode == 0, log[-4000:]
+    assert "resuming from" in log, log[-4000:]
+    assert read_state(latest_checkpoint(out))["step"] == 12
