@@ -104,6 +104,7 @@ def rank_worker(args, cfg) -> None:
     dist.all_reduce(step_s, op=dist.ReduceOp.MAX)
     if dist.get_rank() == 0:
         print(json.dumps({"step_s": float(step_s)}))
+    dist.barrier()  # both ranks are done with the group before either tears it down
     dist.destroy_process_group()
 
 

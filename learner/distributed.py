@@ -116,7 +116,9 @@ class DataParallel:
         return cls(rank=dist.get_rank(), world=dist.get_world_size(), device=device)
 
     def close(self) -> None:
+        """Leave the process group, once every rank is done with it (a torn-down peer can abort gloo)."""
         if self.world > 1 and dist.is_initialized():
+            dist.barrier()
             dist.destroy_process_group()
 
     def summary_writer(self, log_dir: str | Path, **kwargs):
