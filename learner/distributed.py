@@ -44,7 +44,7 @@ def check_world_size(cfg: Config, stage: str) -> None:
 
 
 def restart_count() -> int:
-    """How often torchrun's agent has restarted this job's ranks (--max-restarts); 0 for a plain process."""
+    """How often torchrun has restarted this job's ranks (--max-restarts); 0 for a plain process."""
     return int(os.environ.get("TORCHELASTIC_RESTART_COUNT", "0"))
 
 
