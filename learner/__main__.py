@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 
 from magnified.config import add_config_args, config_from_args, describe
@@ -11,6 +10,7 @@ from learner.sft import main as sft_main
 from magnified.io.checkpoint import latest_checkpoint
 from magnified.io.run_dir import claim_run_dir
 import learner.rlft
+from learner.distributed import check_world_size, is_rank_zero, resuming
 
 SFT_RUN = "runs/sft"
 NO_SFT_CHECKPOINT = f"""no SFT checkpoint under {SFT_RUN}/checkpoints, and RLFT starts from one. Make one first:
@@ -50,6 +50,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{key} = {default!r}\n    {text}")
         return 0
     cfg = config_from_args(args)
+    check_world_size(cfg, args.stage)  # under torchrun, each rank takes an equal share of every batch
     args.out = args.out or (SFT_RUN if args.stage == "sft" else "runs/rlft")
     if args.stage == "rlft" and args.init is None and not args.resume:
         newest = latest_checkpoint(SFT_RUN)
@@ -57,8 +58,8 @@ def main(argv: list[str] | None = None) -> int:
             print(NO_SFT_CHECKPOINT, file=sys.stderr)
             return 2
         args.init = str(newest)
-    # One learner per run directory; under torchrun only rank 0 writes the run.
-    lock = claim_run_dir(args.out, args.resume, args.overwrite) if int(os.environ.get("RANK", "0")) == 0 else None
+    # One learner per run directory; under torchrun only rank 0 writes the run, and a restart resumes.
+    lock = claim_run_dir(args.out, resuming(args.resume, args.out), args.overwrite) if is_rank_zero() else None
     try:
         return sft_main(args, cfg) if args.stage == "sft" else learner.rlft.main(args, cfg)
     finally:
