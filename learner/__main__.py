@@ -38,6 +38,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--help-config", action="store_true", help="list every config key with its default and meaning")
     add_debug_flag(p)
     args = p.parse_args(argv)
+    if args.eval_scenes is not None:  # --eval-scenes "" means none
+        args.eval_scenes = [g for g in args.eval_scenes if g] or ""
     if args.max_steps is not None and args.max_steps < 0:
         p.error(f"--max-steps must be >= 0, not {args.max_steps}")
     return args

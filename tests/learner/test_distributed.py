@@ -16,6 +16,7 @@ from learner.distributed import SINGLE, DataParallel, check_world_size
 from learner.sft import BatchPositions
 from magnified.config import ConfigError, load_config
 from magnified.io.checkpoint import latest_checkpoint, read_state
+from magnified.errors import run_command
 from tests.processes import ROOT, TINY, Drained, env, finish, stop, wait_for
 
 ATOL = 1e-5  # fp32: the ranks sum their gradients in another order than one process does
@@ -99,7 +100,7 @@ def test_a_batch_that_does_not_split_over_the_ranks_is_an_error(monkeypatch, cap
     monkeypatch.setenv("WORLD_SIZE", "3")
     with pytest.raises(ConfigError, match="rl.batch_size = 4 does not split evenly over 3 ranks"):
         check_world_size(cfg, "rlft")
-    assert learner_main.main(["--stage", "sft", "--config", TINY]) == 2
+    assert run_command(learner_main.main, ["--stage", "sft", "--config", TINY]) == 2
     assert capsys.readouterr().err.startswith("error: sft.batch_size = 4 does not split evenly over 3 ranks")
     monkeypatch.setenv("WORLD_SIZE", "2")
     check_world_size(cfg, "sft")
