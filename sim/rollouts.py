@@ -1,5 +1,6 @@
-"""Closed-loop rollouts (actor.mode = closed_loop): each scene is driven in the simulator through the one
-re-plan loop, a plan sampled at every re-plan, and every plan becomes a rollout scored on what was executed.
+"""Closed-loop rollouts (actor.mode = closed_loop): each scene is driven in the simulator (or, with
+data.source = highway, a live highway-env episode with its reactive traffic) through the one re-plan loop, a
+plan sampled at every re-plan, and every plan becomes a rollout scored on what was executed.
 
 For the plan made at re-plan r (step t_r), executed for n_r steps until the next re-plan:
 - the tokens of its waypoints driven before the next re-plan get those waypoints' costs (overlap and
@@ -24,8 +25,8 @@ from magnified.rl.scoring import ScoredPlan, collect_rollouts, steps_per_waypoin
 from magnified.types.route import with_route
 from magnified.types.scene import Scene
 from sim import simulator
-from sim.eval.closed_loop import EvalSettings, LogReplayWorld, Timing, replan_loop
-from sim.eval.results import closed_loop_record, executed_boxes
+from sim.eval.closed_loop import EvalSettings, LogReplayWorld, Timing, World, replan_loop
+from sim.eval.highway_live import HighwayWorld, record_clean_episodes
 from sim.eval.samples import sampling_planner
 
 
@@ -91,29 +92,53 @@ def returns_to_go(segment_rewards: list[float], gamma: float) -> list[float]:
 def collect_closed_loop_rollouts(planner, reward: Reward, scenes: list[Scene], *, samples_per_scene: int, run: str,
                                  actor_id: str, policy_version: int, seed: int, batch_index: int = 0,
                                  cfg: Config | None = None) -> list[RolloutData]:
-    """Drive `samples_per_scene` copies of each scene in closed loop with the planner sampling at
-    rl.temperature; one rollout per plan, scored on the executed states (see the module docstring).
-    cfg (default: the planner's) gives the loop (actor.*), the trajectory and rl.gamma_replan."""
+    """Drive `samples_per_scene` copies of each log scene in closed loop (other agents: actor.agents) with
+    the planner sampling at rl.temperature; one rollout per plan (see the module docstring). cfg (default:
+    the planner's) gives the loop (actor.*), the trajectory and rl.gamma_replan."""
     cfg = cfg or planner.cfg
     settings = closed_loop_settings(cfg, seed)
-    drives = [with_route(sc) for sc in scenes for _ in range(samples_per_scene)]
-    world = LogReplayWorld(drives, settings)
+    world = LogReplayWorld([with_route(sc) for sc in scenes for _ in range(samples_per_scene)], settings)
+    return drive_and_score(world, planner, reward, settings, cfg, samples_per_scene=samples_per_scene, run=run,
+                           actor_id=actor_id, policy_version=policy_version, seed=seed, batch_index=batch_index)
+
+
+def collect_highway_rollouts(planner, reward: Reward, num_episodes: int, *, samples_per_scene: int, run: str,
+                             actor_id: str, policy_version: int, seed: int, batch_index: int = 0,
+                             cfg: Config | None = None) -> list[RolloutData]:
+    """Closed-loop rollouts on live highway-env episodes (data.highway_env), its own reactive IDM traffic
+    around the ego: `num_episodes` fresh clean episodes, `samples_per_scene` live copies of each."""
+    cfg = cfg or planner.cfg
+    settings = closed_loop_settings(cfg, seed)
+    seeds, logs = record_clean_episodes(cfg.data.highway_env, num_episodes, seed * 1_000_003 + batch_index)
+    world = HighwayWorld(cfg.data.highway_env, [s for s in seeds for _ in range(samples_per_scene)],
+                         [log for log in logs for _ in range(samples_per_scene)], settings)
+    try:
+        return drive_and_score(world, planner, reward, settings, cfg, samples_per_scene=samples_per_scene, run=run,
+                               actor_id=actor_id, policy_version=policy_version, seed=seed, batch_index=batch_index)
+    finally:
+        world.close()
+
+
+def drive_and_score(world: World, planner, reward: Reward, settings: EvalSettings, cfg: Config, *,
+                    samples_per_scene: int, run: str, actor_id: str, policy_version: int, seed: int,
+                    batch_index: int) -> list[RolloutData]:
+    """Run the re-plan loop on `world` (drive i = sample i % S of scene i // S) and make every plan a rollout."""
     seen: list[tuple[int, list[Scene], list[PlanResult]]] = []
     replan_loop(world, sampling_planner(planner), settings, Timing(), seed * 1_000_003 + batch_index,
                 on_plan=lambda step, obs, results: seen.append((step, obs, results)))
-    h, out = settings.horizon_steps, []
+    h, s, out = settings.horizon_steps, steps_per_waypoint(cfg), []
     spans = [(step, min(settings.replan_every, h - step)) for step, _, _ in seen]
-    for i, state in enumerate(world.states):
-        costs = closed_loop_record(state, 0.0, world.dt).costs  # (1, H) on the executed states
-        ego_xy = executed_boxes(state)[0]  # (H, 2) world frame
+    for i in range(len(seen[0][1]) if seen else 0):
+        ego_xy, costs = world.executed(i)  # (H, 2) world frame; (1, H) on the executed states
         scored = [score_segment(results[i], costs, step, n, reward, cfg) for (_, _, results), (step, n)
                   in zip(seen, spans)]
         togo = returns_to_go([p.terms["executed"] for p in scored], cfg.rl.gamma_replan)
         episode = f"{actor_id}:{batch_index}:{i // samples_per_scene}:{i % samples_per_scene}"
         for r, ((step, obs, results), (_, n)) in enumerate(zip(seen, spans)):
             scene, plan = obs[i], results[i]
-            with_g = with_return_to_go(scored[r], plan, togo[r], n // steps_per_waypoint(cfg), reward.cfg.level)
-            rollout = to_rollout(scene.in_ego_frame(), plan, with_g, run=run, actor_id=actor_id, policy_version=policy_version, seed=seed,
+            with_g = with_return_to_go(scored[r], plan, togo[r], n // s, reward.cfg.level)
+            rollout = to_rollout(scene.in_ego_frame(), plan, with_g, run=run, actor_id=actor_id,
+                                 policy_version=policy_version, seed=seed,
                                  group_id=(f"{actor_id}:{batch_index}:{i // samples_per_scene}" if r == 0
                                            else f"{episode}:{r}"))
             out.append(dataclasses.replace(rollout, mode="closed_loop", episode_id=episode, replan_index=r,
@@ -131,6 +156,10 @@ def collect(planner, reward: Reward, scenes: list[Scene], cfg: Config, *, run: s
             policy_version: int, seed: int, generator=None, batch_index: int = 0) -> list[RolloutData]:
     """The rollouts of cfg.actor.mode for `scenes`, cfg.actor.samples_per_scene samples each: the one entry
     the actor processes and the serial learner share."""
+    if cfg.actor.mode == "closed_loop" and cfg.data.source == "highway":  # live episodes, not the recordings
+        return collect_highway_rollouts(planner, reward, len(scenes), samples_per_scene=cfg.actor.samples_per_scene,
+                                        run=run, actor_id=actor_id, policy_version=policy_version, seed=seed,
+                                        batch_index=batch_index, cfg=dataclasses.replace(planner.cfg, actor=cfg.actor))
     if cfg.actor.mode == "closed_loop":
         return collect_closed_loop_rollouts(planner, reward, scenes, samples_per_scene=cfg.actor.samples_per_scene,
                                             run=run, actor_id=actor_id, policy_version=policy_version, seed=seed,

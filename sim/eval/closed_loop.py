@@ -14,12 +14,12 @@ import torch
 
 from magnified.config import Config, EvalConfig
 from magnified.inputs.codec import upsample
-from magnified.metrics.planning import logged_future, scene_metrics
+from magnified.metrics.planning import PlanCosts, logged_future, scene_metrics
 from magnified.policy.base import Planner, PlanResult
 from magnified.types.scene import Scene
 from sim import simulator
 from sim.dynamics import get_dynamics
-from sim.eval.results import SceneResult, closed_loop_record
+from sim.eval.results import SceneResult, closed_loop_record, executed_boxes
 
 _EVAL = EvalConfig()  # the defaults live in the config dataclass, once
 
@@ -104,6 +104,10 @@ class World(Protocol):
     def execute(self, plans_world: list[np.ndarray], num_steps: int) -> None:
         """Drive each ego `num_steps` steps along its (H, 2) world-frame plan at sim_hz."""
 
+    def executed(self, i: int) -> tuple[np.ndarray, PlanCosts]:
+        """Drive i so far: the ego's (S, 2) world-frame path and its per-step costs (1, S) against the other
+        agents as they moved."""
+
 
 class LogReplayWorld:
     """Log scenes in the stateless simulator: other agents by log replay or IDM, the ego by the dynamics."""
@@ -124,6 +128,9 @@ class LogReplayWorld:
         for j in range(num_steps):
             pose_j = rollout.pose(j)  # (B, 4)
             self.states = [simulator.step(s, pose_j[i]) for i, s in enumerate(self.states)]
+
+    def executed(self, i: int) -> tuple[np.ndarray, PlanCosts]:
+        return executed_boxes(self.states[i])[0], closed_loop_record(self.states[i], 0.0, self.dt).costs
 
 
 @dataclass

@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from magnified.metrics.geometry import box_corners
-from magnified.metrics.planning import logged_future
+from magnified.metrics.planning import PlanCosts, logged_future
 from magnified.policy.base import Planner
 from magnified.types.frame import Frame
 from magnified.types.scene import Scene
@@ -72,9 +72,36 @@ class HighwayWorld:
                     corners[r, j], valid[r, j] = step[i], True
         return corners, valid
 
+    def executed(self, e: int) -> tuple[np.ndarray, PlanCosts]:
+        corners, valid = self.agent_boxes(e)
+        s = self.step
+        score = score_executed(self.logs[e], self.ego_xy[e, :s], self.ego_heading[e, :s], corners[:, :s],
+                               valid[:, :s], 0.0, 1.0 / self.settings.sim_hz)
+        return self.ego_xy[e, :s], score.costs
+
     def close(self) -> None:
         for a in self.adapters:
             a.close()
+
+
+def record_clean_episodes(env_id: str, num_episodes: int, seed: int, config_overrides: dict | None = None,
+                          max_attempts: int | None = None) -> tuple[list[int], list[Scene]]:
+    """(env seeds, recorded logs) of `num_episodes` episodes whose highway-env expert neither crashes nor
+    leaves the road, trying seeds seed * 1_000_003 + 0, 1, ..."""
+    env = make_env(env_id, config_overrides)
+    logs, seeds, attempt = [], [], 0
+    limit = max_attempts if max_attempts is not None else 10 * num_episodes + 10
+    try:
+        while len(logs) < num_episodes and attempt < limit:
+            s = seed * 1_000_003 + attempt
+            attempt += 1
+            log = record_episode(env, env_id, s, scenario_id=f"{env_id}-live-seed{s}")
+            if log is not None:
+                logs.append(log)
+                seeds.append(s)
+    finally:
+        env.close()
+    return seeds, logs
 
 
 def evaluate_highway(env_id: str, num_episodes: int, planner: Planner, settings: EvalSettings,
@@ -82,17 +109,7 @@ def evaluate_highway(env_id: str, num_episodes: int, planner: Planner, settings:
     """Open and closed loop on `num_episodes` clean live episodes of env_id, planned in one batch per re-plan."""
     timing = Timing()
     start = time.perf_counter()
-    env = make_env(env_id, config_overrides)
-    logs, seeds, attempt = [], [], 0
-    limit = max_attempts if max_attempts is not None else 10 * num_episodes + 10
-    while len(logs) < num_episodes and attempt < limit:
-        seed = settings.seed * 1_000_003 + attempt
-        attempt += 1
-        log = record_episode(env, env_id, seed, scenario_id=f"{env_id}-live-seed{seed}")
-        if log is not None:
-            logs.append(log)
-            seeds.append(seed)
-    env.close()
+    seeds, logs = record_clean_episodes(env_id, num_episodes, settings.seed, config_overrides, max_attempts)
     world = HighwayWorld(env_id, seeds, logs, settings, config_overrides)
     try:
         trace = replan_loop(world, planner, settings, timing, settings.seed * 1_000_003)

@@ -12,7 +12,7 @@ from magnified.inputs.tokenizer import build_tokenizer
 from magnified.io.rollout import RolloutData, RolloutLimits
 from magnified.policy.planner import ModelPlanner
 from magnified.rl.rewards import Reward
-from sim.rollouts import collect_closed_loop_rollouts, returns_to_go
+from sim.rollouts import collect_closed_loop_rollouts, collect_highway_rollouts, returns_to_go
 from tests.fixtures import scene_with_overlap_at, straight_road_scene
 from tests.magnified.policy.test_planner import ScriptedPolicy
 
@@ -73,3 +73,17 @@ def test_replan_every_must_fall_between_waypoints(planner):
     with pytest.raises(ValueError, match="multiple"):
         collect_closed_loop_rollouts(planner, Reward(cfg.reward), [straight_road_scene()], samples_per_scene=1,
                                      run="r", actor_id="a", policy_version=0, seed=0, cfg=cfg)
+
+
+def test_highway_closed_loop_drives_live_episodes_against_their_traffic():
+    cfg = load_config("configs/highway.toml", ["actor.mode=closed_loop"])
+    tok = build_tokenizer(cfg.tokenizer)
+    planner = ModelPlanner(ScriptedPolicy(tok, encode_plan(STRAIGHT * 2.5)), tok, cfg)  # 25 m/s along the lane
+    rollouts = collect_highway_rollouts(planner, Reward(cfg.reward), 1, samples_per_scene=2, run="r", actor_id="a",
+                                        policy_version=0, seed=0)
+    assert len(rollouts) == 2 * 8 and all(r.mode == "closed_loop" for r in rollouts)
+    assert rollouts[0].group_id == rollouts[8].group_id  # the two live copies start from one state
+    for r in rollouts:
+        assert r.executed_xy.shape == (10, 2) and np.isfinite(r.executed_xy).all()
+        assert np.all(np.diff(r.executed_xy[:, 0]) > 0), "the ego drives forward along its plan"
+        assert np.isfinite(r.token_rewards).all() and "return_to_go" in r.reward_terms
