@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import argparse
+import copy
+import dataclasses
 import json
 import math
 import os
@@ -173,9 +175,9 @@ def distributed_run(config: str, ckpt: Path, scenes: str, n_actors: int, steps: 
     }
 
 
-def time_split(config: str, ckpt: Path, scenes: str, steps: int) -> dict:
-    """Mean time per phase of RLFTLearner.step at rl.batch_size, on rollouts sampled in-process."""
-
+def fixed_batch(config: str, ckpt: Path, scenes: str):
+    """(policy, reference, cfg, batch, seconds to sample it): a batch of rl.batch_size rollouts sampled
+    in-process from the checkpoint, as the learner process would receive it."""
     loaded = load_checkpoint(ckpt)  # on the device the learner picks (CUDA, else CPU)
     policy, tokenizer, ckpt_cfg = loaded.policy, loaded.tokenizer, loaded.cfg
     cfg = rlft_config(ckpt_cfg, load_config(config))  # as the learner process builds it
@@ -190,7 +192,44 @@ def time_split(config: str, ckpt: Path, scenes: str, steps: int) -> dict:
                                 samples_per_scene=per_scene, run="bench", actor_id="bench-0", policy_version=0,
                                 seed=0, generator=torch.Generator().manual_seed(0))[:b]
     sample_s = time.perf_counter() - t
-    batch = rollouts_to_batch(rollouts, tokenizer.pad_id)
+    return policy, reference, cfg, rollouts_to_batch(rollouts, tokenizer.pad_id), sample_s
+
+
+class UnsharedLearner(RLFTLearner):
+    """The learner before the shared pass: the reference runs its whole forward (encoder, grammar) on its own."""
+
+    def reference_pass(self, batch, warming):
+        with torch.no_grad():
+            return {}, self.reference(batch.images, batch.prompt_ids, batch.prompt_mask, batch.actions).logits
+
+
+def learner_rates(config: str, ckpt: Path, scenes: str, steps: int, trials: int) -> dict:
+    """Seconds per RLFTLearner.step on one fixed batch (no transport, no sampling) for each setting, `steps`
+    steps per trial, trials in alternating order (ABBA); rl.diagnostics_every = 0 in all of them."""
+    policy, reference, cfg, batch, _ = fixed_batch(config, ckpt, scenes)
+    settings = {"unshared": (UnsharedLearner, "none"), "none": (RLFTLearner, "none"),
+                "vision": (RLFTLearner, "vision"), "encoder": (RLFTLearner, "encoder")}
+    learners = {}
+    for name, (cls, freeze) in settings.items():
+        c = dataclasses.replace(cfg, rl=dataclasses.replace(cfg.rl, freeze=freeze, diagnostics_every=0))
+        learners[name] = cls(copy.deepcopy(policy), reference, c)
+        learners[name].step(batch)  # warm-up
+    times: dict[str, list[float]] = {name: [] for name in settings}
+    for trial in range(trials):
+        for name in (list(settings) if trial % 2 == 0 else list(settings)[::-1]):
+            t = time.perf_counter()
+            for _ in range(steps):
+                learners[name].step(batch)
+            times[name].append((time.perf_counter() - t) / steps)
+    step_s = {name: statistics.median(v) for name, v in times.items()}
+    return {"batch": len(batch.group), "step_s": step_s, "times": times,
+            "rollouts_per_s": {name: len(batch.group) / v for name, v in step_s.items()}}
+
+
+def time_split(config: str, ckpt: Path, scenes: str, steps: int) -> dict:
+    """Mean time per phase of RLFTLearner.step at rl.batch_size, on rollouts sampled in-process."""
+    policy, reference, cfg, batch, sample_s = fixed_batch(config, ckpt, scenes)
+    b = len(batch.group)
     learner = RLFTLearner(policy, reference, cfg)
     learner.step(batch)  # warm-up
     phases = ("time_reference_s", "time_forward_s", "time_loss_s", "time_backward_s")
@@ -217,6 +256,9 @@ def main() -> None:
     p.add_argument("--split-steps", type=int, default=10, help="timed in-process learner steps")
     p.add_argument("--trials", type=int, default=2, help="runs per actor count, in ABBA order; the median is reported")
     p.add_argument("--timeout", type=float, default=300.0, help="[s] per distributed run")
+    p.add_argument("--learner-only", action="store_true", help="only the learner's rollouts/s by rl.freeze (no actors)")
+    p.add_argument("--learner-steps", type=int, default=3, help="learner steps per setting and trial (fixed batch)")
+    p.add_argument("--learner-trials", type=int, default=4, help="trials per setting, in alternating order; median")
     args = p.parse_args()
     torch.set_num_threads(1)  # as OMP_NUM_THREADS=1 in the learner process
     config = str(Path(args.config).resolve())
@@ -234,6 +276,22 @@ def main() -> None:
         elif scenes is None:
             sys.exit(f"no scenes: pass --scenes, or make {DEFAULT_SCENES} with `python -m sim.make_scenes`")
         print(f"checkpoint {ckpt}; scenes {scenes}; config {args.config}; {os.cpu_count()} CPUs", flush=True)
+
+        rates = learner_rates(config, ckpt, scenes, args.learner_steps, args.learner_trials)
+        base = rates["step_s"]["unshared"]
+        print(f"learner on one fixed batch of {rates['batch']} ({args.learner_steps} steps x {args.learner_trials} "
+              f"trials, median; load {os.getloadavg()[0]:.1f}):", flush=True)
+        for name, step_s in rates["step_s"].items():
+            label = "freeze none, no shared pass (before)" if name == "unshared" else f"rl.freeze = {name}"
+            print(f"  {label:38s} {step_s:7.3f} s/step  {rates['rollouts_per_s'][name]:7.2f} rollouts/s  "
+                  f"{base / step_s:5.2f}x  (trials {', '.join(f'{t:.3f}' for t in rates['times'][name])})")
+        if args.learner_only:
+            enc = rates["rollouts_per_s"]["encoder"]
+            print(json.dumps({"name": "rlft_learner_rollouts_per_s_freeze_encoder", "value": round(enc, 3),
+                              "unit": "rollouts/s", "baseline": "rl.freeze = none before the shared pass, same run",
+                              "baseline_value": round(rates["rollouts_per_s"]["unshared"], 3),
+                              "ratio": round(base / rates["step_s"]["encoder"], 3)}))
+            return
 
         runs: dict[int, list[dict]] = {1: [], 2: []}
         for trial in range(args.trials):

@@ -157,6 +157,11 @@ class RLConfig:
                                 "over the plans of one scene, per waypoint)")
     advantage_norm: str = _f("batch", "advantage normalisation: batch (whiten over the batch's tokens, the paper's) | "
                                       "none | group (divide by each group's std; needs baseline = group)")
+    freeze: str = _f("none", "train only the decoder and the value head: none | vision (the ViT is fixed) | encoder "
+                             "(the ViT, the prompt encoder and the token table); the reference shares that pass")
+    value_warmup_steps: int = _f(0, "first learner steps that train the value head only, on the init policy's rollouts")
+    diagnostics_every: int = _f(10, "steps between gradient diagnostics (the halves' policy-gradient cosine; one "
+                                    "more backward pass); 0 = off")
     grad_clip: float = _f(1.0, "gradient-norm clip")
     max_policy_lag: int = _f(4, "drop rollouts more than this many versions old")
     sync_every: int = _f(1, "publish weights every N steps")
@@ -176,6 +181,12 @@ class RLConfig:
             raise ConfigError(f"rl.advantage_norm must be batch, none or group, not {self.advantage_norm!r}")
         if self.advantage_norm == "group" and self.baseline != "group":
             raise ConfigError("rl.advantage_norm = group needs rl.baseline = group")
+        if self.freeze not in ("none", "vision", "encoder"):
+            raise ConfigError(f"rl.freeze must be none, vision or encoder, not {self.freeze!r}")
+        if not 0 <= self.value_warmup_steps:
+            raise ConfigError(f"rl.value_warmup_steps must be >= 0, not {self.value_warmup_steps}")
+        if not 0 <= self.diagnostics_every:
+            raise ConfigError(f"rl.diagnostics_every must be >= 0, not {self.diagnostics_every}")
 
 
 @dataclass(frozen=True)

@@ -305,8 +305,9 @@ class PlanGrammar:
         mask = self.mask(state, reached if self.max_step_m > 0 else None)  # the same reach when limited
         return logits.masked_fill(~mask, MASKED_LOGIT), mask, self._values(state, t, reached)
 
-    def constrain_sequence(self, logits: torch.Tensor, target_ids: torch.Tensor) -> torch.Tensor:
-        """Teacher-forced logits (B, L, V), position j predicting target_ids[:, j] -> masked logits."""
+    def sequence_mask(self, target_ids: torch.Tensor) -> torch.Tensor:
+        """(B, L, V) bool: the tokens allowed at each teacher-forced position j (predicting target_ids[:, j]).
+        It depends on the targets only, so a policy and its reference can share it."""
         B, L = target_ids.shape
         state = self.initial(B, target_ids.device)
         masks = []
@@ -315,4 +316,11 @@ class PlanGrammar:
             outside = ~m.gather(1, target_ids[:, j, None])  # (B, 1): this token leaves the language
             masks.append(m | outside)
             state = self.advance(state, target_ids[:, j], m)
-        return logits.masked_fill(~torch.stack(masks, dim=1), MASKED_LOGIT)
+        return torch.stack(masks, dim=1)  # (B, L, V)
+
+    def constrain_sequence(self, logits: torch.Tensor, target_ids: torch.Tensor,
+                           allowed: torch.Tensor | None = None) -> torch.Tensor:
+        """Teacher-forced logits (B, L, V), position j predicting target_ids[:, j] -> masked logits;
+        `allowed`: sequence_mask(target_ids), when the caller has it already."""
+        allowed = self.sequence_mask(target_ids) if allowed is None else allowed
+        return logits.masked_fill(~allowed, MASKED_LOGIT)

@@ -58,6 +58,37 @@ class ForwardOutput:
         return logp.gather(-1, target_ids.unsqueeze(-1)).squeeze(-1)  # (B, L)
 
 
+@dataclass(frozen=True)
+class SharedPass:
+    """What a policy and its frozen reference compute once per RL batch (rl.freeze), without gradients.
+
+    rows (B,) int64: each row's index among the U distinct (image, prompt) inputs; first (U,) int64: the
+    first row of each (the plans sampled for one scene share their inputs, so the encoder runs U times)
+    frozen: the frozen part's output for the U inputs (backend-specific), None when nothing is frozen
+    allowed (B, L, V) bool: the decoding constraint along the targets, None without one
+    """
+
+    rows: torch.Tensor
+    first: torch.Tensor
+    frozen: Any = None
+    allowed: torch.Tensor | None = None
+
+
+def distinct_rows(*tensors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(rows (B,), first (U,)) int64 of the distinct rows of tensors sharing dim 0: row i equals row first[rows[i]]."""
+    seen: dict[bytes, int] = {}
+    rows, first = [], []
+    host = [t.detach().cpu().contiguous().numpy() for t in tensors]
+    for i in range(tensors[0].shape[0]):
+        key = b"".join(h[i].tobytes() for h in host)
+        if key not in seen:
+            seen[key] = len(first)
+            first.append(i)
+        rows.append(seen[key])
+    dev = tensors[0].device
+    return torch.tensor(rows, dtype=torch.int64, device=dev), torch.tensor(first, dtype=torch.int64, device=dev)
+
+
 class Policy(nn.Module, abc.ABC):
     """A vision-language planner: (raster, prompt tokens) -> plan tokens, with a value head.
 
@@ -99,6 +130,24 @@ class Policy(nn.Module, abc.ABC):
         the unconstrained logits (plain cross-entropy; the constraint is a decoding-time choice).
         A backend without a constraint ignores it.
         """
+
+    def frozen_parameters(self, part: str) -> list[nn.Parameter]:
+        """The parameters rl.freeze = `part` keeps fixed; a backend without such a part refuses."""
+        raise ValueError(f"rl.freeze = {part!r}: the {self.backend} backend has no frozen part; use none")
+
+    def shared_pass(self, images: torch.Tensor, prompt_ids: torch.Tensor, prompt_mask: torch.Tensor,
+                    target_ids: torch.Tensor, freeze: str = "none") -> SharedPass | None:
+        """What `forward(..., shared=...)` of this model and of a copy with the same frozen part can reuse;
+        None: nothing (each forward computes everything)."""
+        if freeze != "none":
+            self.frozen_parameters(freeze)
+        return None
+
+    def init_value_head(self) -> None:
+        """Re-initialise the value head (RLFT starts with a fresh baseline); backends use their own init."""
+        for m in self.value_head.modules():
+            if isinstance(m, nn.Linear):
+                m.reset_parameters()
 
     def extra_files(self) -> dict[str, bytes]:
         """Backend files a checkpoint must hold besides model.safetensors (e.g. an HF config)."""

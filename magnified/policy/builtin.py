@@ -10,7 +10,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from magnified.inputs.grammar import PlanGrammar
-from magnified.policy.base import ForwardOutput, Policy, SampleOutput, finish_sample, median_token, pick_token
+from magnified.policy.base import (ForwardOutput, Policy, SampleOutput, SharedPass, distinct_rows, finish_sample,
+                                   median_token, pick_token)
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,13 @@ class EncoderMemory:
 
     states: torch.Tensor
     mask: torch.Tensor
+
+
+# rl.freeze: the top-level modules each frozen part holds. The prompt encoder reads the token table,
+# so freezing it freezes the decoder's input embedding too.
+VISION_PARTS = ("patch_embed", "image_pos", "vit", "vit_ln")
+FROZEN_PARTS = {"vision": VISION_PARTS,
+                "encoder": VISION_PARTS + ("tok_emb", "prompt_pos", "encoder", "enc_ln")}
 
 
 # ----------------------------------------------------------------------------- blocks
@@ -191,6 +199,10 @@ class BuiltinPolicy(Policy):
         for p in (self.image_pos, self.prompt_pos, self.dec_pos):
             nn.init.normal_(p, std=0.02)
 
+    def init_value_head(self) -> None:
+        """The model's own init (normal(0, 0.02), zero biases), so a fresh head starts near V = 0."""
+        self.value_head.apply(self._init_weights)
+
     @staticmethod
     def _init_weights(m: nn.Module) -> None:
         if isinstance(m, (nn.Linear, nn.Conv2d)):
@@ -223,18 +235,26 @@ class BuiltinPolicy(Policy):
 
     # ------------------------------------------------------------------ encoder
 
-    def encode(self, images: torch.Tensor, prompt_ids: torch.Tensor, prompt_mask: torch.Tensor) -> EncoderMemory:
+    def encode_image(self, images: torch.Tensor) -> torch.Tensor:
+        """The vision part: images (B, H, W, 3) uint8 -> image tokens (B, N, D)."""
         s = self.shape
         B, H, W, C = images.shape
         if (H, W, C) != (s.raster_px, s.raster_px, 3):
             raise ValueError(f"images must be (B, {s.raster_px}, {s.raster_px}, 3), got {tuple(images.shape)}")
-        prompt_ids, prompt_mask = prompt_ids[:, :s.max_prompt_tokens], prompt_mask[:, :s.max_prompt_tokens]
         x = images.to(self.image_pos.dtype).permute(0, 3, 1, 2) / 255.0  # (B, 3, H, W)
         p = self.patch_embed(x).flatten(2).transpose(1, 2)  # (B, N, D)
         p = p + self.image_pos  # (B, N, D)
         for block in self.vit:
             p = block(p)  # (B, N, D)
-        p = self.vit_ln(p)
+        return self.vit_ln(p)
+
+    def encode(self, images: torch.Tensor, prompt_ids: torch.Tensor, prompt_mask: torch.Tensor,
+               image_tokens: torch.Tensor | None = None) -> EncoderMemory:
+        """`image_tokens`: encode_image(images), when the caller has it already (a frozen vision part)."""
+        s = self.shape
+        B = images.shape[0]
+        prompt_ids, prompt_mask = prompt_ids[:, :s.max_prompt_tokens], prompt_mask[:, :s.max_prompt_tokens]
+        p = self.encode_image(images) if image_tokens is None else image_tokens  # (B, N, D)
         P = prompt_ids.shape[1]
         t = self.tok_emb(prompt_ids) + self.prompt_pos[:, :P]  # (B, P, D)
         h = torch.cat([p, t], dim=1)  # (B, S, D)
@@ -252,27 +272,61 @@ class BuiltinPolicy(Policy):
 
     def _decode(self, dec_in: torch.Tensor, memory: EncoderMemory, start: int = 0,
                 caches: list[KVCache] | None = None,
-                cross_kv: list[tuple[torch.Tensor, torch.Tensor]] | None = None) -> torch.Tensor:
-        """dec_in (B, T) ids at positions start..start+T-1 -> final hidden states (B, T, D)."""
+                cross_kv: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
+                rows: torch.Tensor | None = None) -> torch.Tensor:
+        """dec_in (B, T) ids at positions start..start+T-1 -> final hidden states (B, T, D). `rows` (B,):
+        decoder row i reads memory row rows[i] (memory holds the U distinct inputs)."""
         T = dec_in.shape[1]
         if start + T > self.shape.max_output_tokens:
             raise ValueError(f"decoder length {start + T} exceeds model.max_output_tokens={self.shape.max_output_tokens}")
         cross_kv = cross_kv if cross_kv is not None else self._cross_kv(memory)
-        cross_mask = memory.mask[:, None, None, :]  # (B, 1, 1, S)
+        mask = memory.mask
+        if rows is not None:  # keys/values projected once per distinct input, then spread over its rows
+            cross_kv = [(k[rows], v[rows]) for k, v in cross_kv]  # (B, nh, S, hs) x2
+            mask = mask[rows]
+        cross_mask = mask[:, None, None, :]  # (B, 1, 1, S)
         x = self.tok_emb(dec_in) + self.dec_pos[:, start:start + T]  # (B, T, D)
         for i, block in enumerate(self.decoder):
             x = block(x, cross_kv[i], cross_mask, None if caches is None else caches[i])  # (B, T, D)
         return self.dec_ln(x)
 
+    def frozen_parameters(self, part: str) -> list[nn.Parameter]:
+        if part not in FROZEN_PARTS:
+            raise ValueError(f"rl.freeze must be none, {' or '.join(FROZEN_PARTS)}, not {part!r}")
+        return [p for name, p in self.named_parameters() if name.split(".")[0] in FROZEN_PARTS[part]]
+
+    @torch.no_grad()
+    def shared_pass(self, images: torch.Tensor, prompt_ids: torch.Tensor, prompt_mask: torch.Tensor,
+                    target_ids: torch.Tensor, freeze: str = "none") -> SharedPass:
+        """The distinct inputs, the frozen part's output on them (vision: image tokens (U, N, D); encoder:
+        the EncoderMemory (U rows)) and the grammar's mask along the targets."""
+        rows, first = distinct_rows(images, prompt_ids, prompt_mask)
+        frozen = None
+        if freeze == "vision":
+            frozen = self.encode_image(images[first])
+        elif freeze == "encoder":
+            frozen = self.encode(images[first], prompt_ids[first], prompt_mask[first])
+        elif freeze != "none":
+            self.frozen_parameters(freeze)  # refuses the unknown part
+        allowed = self.grammar.sequence_mask(target_ids) if self.grammar is not None else None
+        return SharedPass(rows=rows, first=first, frozen=frozen, allowed=allowed)
+
     def forward(self, images: torch.Tensor, prompt_ids: torch.Tensor, prompt_mask: torch.Tensor,
-                target_ids: torch.Tensor, constrained: bool = True) -> ForwardOutput:
-        memory = self.encode(images, prompt_ids, prompt_mask)
+                target_ids: torch.Tensor, constrained: bool = True, shared: SharedPass | None = None) -> ForwardOutput:
+        """`shared`: shared_pass(...) of this batch, from this model or one with the same frozen part."""
+        rows = allowed = None
+        if shared is None:
+            memory = self.encode(images, prompt_ids, prompt_mask)
+        else:
+            rows, first, allowed = shared.rows, shared.first, shared.allowed
+            memory = shared.frozen if isinstance(shared.frozen, EncoderMemory) else self.encode(
+                images[first], prompt_ids[first], prompt_mask[first], image_tokens=shared.frozen)  # U rows
         bos = target_ids.new_full((target_ids.shape[0], 1), self.shape.bos_id)  # (B, 1)
         dec_in = torch.cat([bos, target_ids[:, :-1]], dim=1)  # (B, L)
-        hidden = self._decode(dec_in, memory)  # (B, L, D)
+        hidden = self._decode(dec_in, memory, rows=rows)  # (B, L, D)
         logits = self.lm_head(hidden)  # (B, L, V)
         if self.grammar is not None and constrained:
-            logits = self.grammar.constrain_sequence(logits, target_ids)
+            logits = self.grammar.constrain_sequence(logits, target_ids, allowed)
         values = self.value_head(hidden).squeeze(-1)  # (B, L)
         return ForwardOutput(logits=logits, values=values, hidden=hidden)
 

@@ -109,6 +109,14 @@ class HFPolicy(Policy):
         return cls(model, image, image_token_id, num_image_tokens, tokenizer.vocab_size,
                    tokenizer.bos_id, tokenizer.eos_id, tokenizer.pad_id)
 
+    def init_value_head(self) -> None:
+        """The wrapped model's own init: normal(0, initializer_range) weights, zero biases."""
+        std = float(getattr(self.model.config.get_text_config(), "initializer_range", 0.02))
+        for m in self.value_head.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.normal_(m.weight, std=std)
+                nn.init.zeros_(m.bias)
+
     def extra_files(self) -> dict[str, bytes]:
         spec = {"size": self.image.size, "mean": list(self.image.mean), "std": list(self.image.std),
                 "image_token_id": self.image_token_id}

@@ -27,9 +27,13 @@ class RLLoss:
     mean_advantage_raw: torch.Tensor
     importance_weight_mean: torch.Tensor
     informative_groups: float = 0.0  # share of multi-plan groups whose returns differ
+    # With their graphs, for the gradient diagnostics: total = (1 - alpha) * pg_rows.sum() + penalty.
+    pg_rows: torch.Tensor | None = None  # (B,) each row's share of pg
+    penalty: torch.Tensor | None = None  # alpha * kl + value_coef * value
 
     def scalars(self) -> dict[str, float]:
-        return {k: float(v.detach()) if isinstance(v, torch.Tensor) else float(v) for k, v in self.__dict__.items()}
+        return {k: float(v.detach()) if isinstance(v, torch.Tensor) else float(v) for k, v in self.__dict__.items()
+                if k not in ("pg_rows", "penalty")}
 
 
 def rewards_to_go(rewards: torch.Tensor, mask: torch.Tensor, gamma: float) -> torch.Tensor:
@@ -61,6 +65,27 @@ def token_logprobs(logits: torch.Tensor, actions: torch.Tensor, temperature: flo
     return logp_all.gather(-1, actions[..., None]).squeeze(-1), logp_all
 
 
+class ExactKL(torch.autograd.Function):
+    """KL(softmax(z) || softmax(z_ref)) per position (..., V) -> (...), with the closed-form gradient
+    p (log p - log q - KL) and none for z_ref. It is exactly zero where the two logits are equal: autograd's
+    route through log_softmax leaves a rounding residue of about 1e-8 there, which AdamW turns into a step."""
+
+    @staticmethod
+    def forward(ctx, logits: torch.Tensor, ref_logits: torch.Tensor) -> torch.Tensor:
+        logp = F.log_softmax(logits.float(), dim=-1)  # (..., V)
+        diff = logp - F.log_softmax(ref_logits.float(), dim=-1)  # (..., V) log p - log q
+        p = logp.exp()
+        kl = (p * diff).sum(-1)  # (...)
+        ctx.save_for_backward(p, diff, kl)
+        ctx.dtype = logits.dtype
+        return kl
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        p, diff, kl = ctx.saved_tensors
+        return (grad[..., None] * p * (diff - kl[..., None])).to(ctx.dtype), None
+
+
 def kl_to_reference(logits: torch.Tensor, ref_logits: torch.Tensor, actions: torch.Tensor,
                     estimator: str = "exact") -> torch.Tensor:
     """Per-token KL(pi || pi_ref) (B, L).
@@ -68,10 +93,10 @@ def kl_to_reference(logits: torch.Tensor, ref_logits: torch.Tensor, actions: tor
     exact: sum over the vocabulary of p log(p / q); k1: log p(a) - log q(a); k3: (q/p)(a) - 1 - log(q/p)(a),
     where a are the sampled tokens (k1/k3 are unbiased estimators for large vocabularies).
     """
+    if estimator == "exact":
+        return ExactKL.apply(logits, ref_logits.detach())  # (B, L)
     logp = F.log_softmax(logits.float(), dim=-1)  # (B, L, V)
     logq = F.log_softmax(ref_logits.float(), dim=-1)  # (B, L, V)
-    if estimator == "exact":
-        return (logp.exp() * (logp - logq)).sum(-1)  # (B, L)
     lp_a = logp.gather(-1, actions[..., None]).squeeze(-1)  # (B, L)
     lq_a = logq.gather(-1, actions[..., None]).squeeze(-1)  # (B, L)
     if estimator == "k1":
@@ -149,11 +174,13 @@ def rl_loss(
     if importance_clip > 0 and behaviour_logprobs is not None:
         weight = torch.exp(logp.detach() - behaviour_logprobs.float()).clamp(max=importance_clip)
 
-    pg = -(weight * logp * adv * maskf).sum() / batch
+    surrogate = weight * logp * adv * maskf  # (B, L)
+    pg = -surrogate.sum() / batch
     kl_tok = kl_to_reference(logits, ref_logits, actions, kl_estimator) * maskf  # (B, L)
     kl = kl_tok.sum() / batch
     value = (((values.float() - returns) ** 2) * maskf).sum() / batch
-    total = (1.0 - alpha) * pg + alpha * kl + value_coef * value
+    penalty = alpha * kl + value_coef * value
+    total = (1.0 - alpha) * pg + penalty
 
     n = maskf.sum().clamp(min=1)
     entropy = -(logp_all.exp() * logp_all).sum(-1)  # (B, L)
@@ -165,4 +192,5 @@ def rl_loss(
         mean_advantage_raw=((adv_raw.sum() / n)).detach(),
         importance_weight_mean=((weight * maskf).sum() / n).detach(),
         informative_groups=informative_fraction(returns[:, 0], group) if group is not None else 0.0,
+        pg_rows=-surrogate.sum(-1) / batch, penalty=penalty,
     )

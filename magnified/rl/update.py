@@ -6,18 +6,17 @@ import time
 import torch
 
 from magnified.config import Config
-from magnified.rl.loss import rl_loss
+from magnified.rl.diagnostics import grad_cosine, halves
+from magnified.rl.loss import RLLoss, rl_loss
 from magnified.rl.batch import RLBatch, rl_lr
 
 
 def reset_value_head(policy: torch.nn.Module) -> None:
-    """Re-initialise the value head: RLFT starts with a fresh baseline (the SFT head never trained)."""
-    head = getattr(policy, "value_head", None)
-    if head is None:
+    """Re-initialise the value head with the model's own init: RLFT starts with a fresh baseline (the SFT
+    head never trained), near V = 0."""
+    if getattr(policy, "value_head", None) is None:
         raise AttributeError(f"{type(policy).__name__} has no value_head")
-    for m in head.modules():
-        if hasattr(m, "reset_parameters"):
-            m.reset_parameters()
+    policy.init_value_head()
 
 
 def frozen_copy(policy: torch.nn.Module) -> torch.nn.Module:
@@ -29,11 +28,27 @@ def frozen_copy(policy: torch.nn.Module) -> torch.nn.Module:
     return ref
 
 
+def freeze_part(policy: torch.nn.Module, reference: torch.nn.Module, part: str) -> None:
+    """rl.freeze: fix `part` of the policy. The reference computes that part for both models, so it must hold
+    the same weights there (a policy trained with another rl.freeze does not)."""
+    mine, theirs = policy.frozen_parameters(part), reference.frozen_parameters(part)
+    if len(mine) != len(theirs) or any(not torch.equal(a, b.to(a.device)) for a, b in zip(mine, theirs)):
+        raise ValueError(f"rl.freeze = {part}: the policy's {part} differs from the reference's "
+                         "(was it trained with another rl.freeze?)")
+    for p in mine:
+        p.requires_grad_(False)
+
+
 class RLFTLearner:
-    """One REINFORCE + value baseline + KL update per `step(batch)`; knows nothing of processes."""
+    """One REINFORCE + value baseline + KL update per `step(batch)`; knows nothing of processes.
+
+    The first rl.value_warmup_steps steps train the value head only (the policy, still the reference,
+    samples the batches); the policy's learning-rate schedule starts after them."""
 
     def __init__(self, policy, reference, cfg: Config, step: int = 0):
         self.policy, self.reference, self.cfg, self.step_count = policy, reference, cfg, step
+        if cfg.rl.freeze != "none":
+            freeze_part(policy, reference, cfg.rl.freeze)
         head = {id(p) for p in policy.value_head.parameters()}
         self.value_params = [p for p in policy.value_head.parameters() if p.requires_grad]
         self.policy_params = [p for p in policy.parameters() if p.requires_grad and id(p) not in head]
@@ -43,25 +58,39 @@ class RLFTLearner:
         self.optimizer = torch.optim.AdamW([{"params": self.policy_params}, {"params": self.value_params}],
                                            lr=rl_lr(step, cfg), weight_decay=0.0)
 
+    def reference_pass(self, batch: RLBatch, warming: bool) -> tuple[dict, torch.Tensor | None]:
+        """(what the policy's forward reuses, the reference's logits on the batch's actions), without gradients.
+        The reference computes what both models share once: the frozen part on each distinct input and the
+        grammar's mask along the actions. While warming there are no reference logits: the policy is the reference."""
+        with torch.no_grad():
+            shared = self.reference.shared_pass(batch.images, batch.prompt_ids, batch.prompt_mask, batch.actions,
+                                                self.cfg.rl.freeze)
+            kw = {} if shared is None else {"shared": shared}
+            if warming:
+                return kw, None
+            return kw, self.reference(batch.images, batch.prompt_ids, batch.prompt_mask, batch.actions, **kw).logits
+
     def step(self, batch: RLBatch) -> dict[str, float]:
-        """Train on one batch; returns loss terms, grad norm, learning rate and the time split [s]."""
+        """Train on one batch; returns loss terms, grad norm, learning rate, diagnostics and the time split [s]."""
         cfg, dev = self.cfg, self.policy.device
         batch = batch.to(dev)
-        lr = rl_lr(self.step_count, cfg)
+        warming = self.step_count < cfg.rl.value_warmup_steps
+        lr = 0.0 if warming else rl_lr(self.step_count - cfg.rl.value_warmup_steps, cfg)
         policy_group, value_group = self.optimizer.param_groups
         policy_group["lr"] = lr
-        value_group["lr"] = cfg.rl.value_lr if cfg.rl.value_lr > 0 else lr
+        value_group["lr"] = cfg.rl.value_lr if cfg.rl.value_lr > 0 else (cfg.rl.lr_peak if warming else lr)
         self.policy.train()
         t0 = time.perf_counter()
-        with torch.no_grad():
-            ref_out = self.reference(batch.images, batch.prompt_ids, batch.prompt_mask, batch.actions)
+        shared, ref_logits = self.reference_pass(batch, warming)
         t1 = time.perf_counter()
-        out = self.policy(batch.images, batch.prompt_ids, batch.prompt_mask, batch.actions)
+        with torch.set_grad_enabled(not warming):
+            out = self.policy(batch.images, batch.prompt_ids, batch.prompt_mask, batch.actions, **shared)
+        ref_logits = out.logits if ref_logits is None else ref_logits
+        t2 = time.perf_counter()
         # V_phi reads detached decoder states: the value loss trains the head only, so its scale
         # (returns of several units) never swamps the policy gradient under one norm clip.
         values = self.policy.value_head(out.hidden.detach()).squeeze(-1)  # (B, L)
-        t2 = time.perf_counter()
-        loss = rl_loss(out.logits, ref_out.logits, values, batch.actions, batch.rewards, batch.mask,
+        loss = rl_loss(out.logits, ref_logits, values, batch.actions, batch.rewards, batch.mask,
                        alpha=cfg.rl.alpha, gamma=cfg.rl.gamma, value_coef=cfg.rl.value_coef,
                        kl_estimator=cfg.rl.kl_estimator, behaviour_logprobs=batch.behaviour_logprobs,
                        importance_clip=cfg.rl.importance_clip, temperature=cfg.rl.temperature,
@@ -69,13 +98,37 @@ class RLFTLearner:
                        waypoint_ends=batch.waypoint_ends, waypoint_ends_valid=batch.waypoint_ends_valid)
         t3 = time.perf_counter()
         self.optimizer.zero_grad(set_to_none=True)
-        loss.total.backward()
+        every = cfg.rl.diagnostics_every
+        diagnostics = {}
+        if not warming and every and self.step_count % every == 0 and len(batch.group) > 1:
+            diagnostics = self.backward_with_diagnostics(loss, batch.group)
+        else:
+            loss.total.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(self.policy_params, cfg.rl.grad_clip)
         value_grad_norm = torch.nn.utils.clip_grad_norm_(self.value_params, cfg.rl.grad_clip)
         self.optimizer.step()
         t4 = time.perf_counter()
         self.step_count += 1
         stats = loss.scalars()
-        stats.update(grad_norm=float(grad_norm), value_grad_norm=float(value_grad_norm), lr=lr, time_reference_s=t1 - t0, time_forward_s=t2 - t1,
+        stats.update(grad_norm=float(grad_norm), value_grad_norm=float(value_grad_norm), lr=lr,
+                     value_warmup=float(warming), **diagnostics, time_reference_s=t1 - t0, time_forward_s=t2 - t1,
                      time_loss_s=t3 - t2, time_backward_s=t4 - t3)
         return stats
+
+    def backward_with_diagnostics(self, loss: RLLoss, group: torch.Tensor) -> dict[str, float]:
+        """The same gradients as loss.total.backward(), in three passes: the policy-gradient term of each half
+        of the batch (halves keep groups whole), then the KL and value terms. Returns the cosine between the
+        halves' policy gradients (near 1: the batch agrees on a direction; near 0: noise) and their norm."""
+        a, b = halves(group)
+        w = 1.0 - self.cfg.rl.alpha
+
+        def grads() -> list[torch.Tensor]:
+            return [torch.zeros_like(p) if p.grad is None else p.grad.detach().clone() for p in self.policy_params]
+
+        (w * loss.pg_rows[a].sum()).backward(retain_graph=True)
+        g_a = grads()
+        (w * loss.pg_rows[b].sum()).backward(retain_graph=True)
+        g_b = [g - ga for g, ga in zip(grads(), g_a)]
+        loss.penalty.backward()
+        norm = sum(float(((x + y).double() ** 2).sum()) for x, y in zip(g_a, g_b)) ** 0.5
+        return {"diag_pg_cosine_halves": grad_cosine(g_a, g_b), "diag_pg_grad_norm": norm}

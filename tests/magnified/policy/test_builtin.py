@@ -216,3 +216,47 @@ def test_the_learner_scores_samples_at_their_temperature(setup):
     assert float(at_t.kl_per_token) == pytest.approx(0.0, abs=1e-6)
     at_one, _ = token_logprobs(logits, out.tokens)  # what a learner ignoring rl.temperature computes
     assert (at_one - out.logprobs).abs()[out.mask].max().item() > 0.05, "T matters: the check can fail"
+
+
+@pytest.mark.parametrize("freeze", ["none", "vision", "encoder"])
+def test_shared_pass_gives_the_plain_forward(setup, freeze):
+    """rl.freeze's shared pass (each distinct input encoded once, the grammar's mask computed once, the frozen
+    part's output reused) changes neither the logits, the values nor the gradients of the parts that train."""
+    cfg, tok, policy = setup
+    images, prompt_ids, prompt_mask = batch(cfg, tok)
+    rows = torch.tensor([0, 1, 1, 2, 0])  # plans of one scene share their inputs
+    images, prompt_ids, prompt_mask = images[rows], prompt_ids[rows], prompt_mask[rows]
+    target = policy.sample(images, prompt_ids, prompt_mask, 12, generator=torch.Generator().manual_seed(1)).tokens
+    shared = policy.shared_pass(images, prompt_ids, prompt_mask, target, freeze)
+    assert shared.rows.tolist() == [0, 1, 1, 2, 0] and shared.first.tolist() == [0, 1, 3]
+    assert shared.allowed.shape == (5, target.shape[1], tok.vocab_size)
+    outs = []
+    for kw in ({}, {"shared": shared}):
+        policy.zero_grad(set_to_none=True)
+        out = policy(images, prompt_ids, prompt_mask, target, **kw)
+        (out.logits.logsumexp(-1).sum() + out.values.sum()).backward()
+        outs.append((out, {n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None}))
+    (plain, plain_grads), (reused, reused_grads) = outs
+    torch.testing.assert_close(reused.logits, plain.logits, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(reused.values, plain.values, rtol=1e-5, atol=1e-5)
+    frozen = {id(p) for p in ([] if freeze == "none" else policy.frozen_parameters(freeze))}
+    trained = {n for n, p in policy.named_parameters() if id(p) not in frozen}
+    # the frozen part gets no gradient from the shared pass (the token table still does, as the decoder's input)
+    assert set(reused_grads) - {"tok_emb.weight"} == trained - {"tok_emb.weight"}
+    for name in trained:
+        torch.testing.assert_close(reused_grads[name], plain_grads[name], rtol=1e-4, atol=1e-6)
+
+
+def test_frozen_parts():
+    cfg = load_config("configs/tiny.toml")
+    policy = build_policy(cfg, build_tokenizer(cfg.tokenizer), device="cpu")
+    names = {id(p): n for n, p in policy.named_parameters()}
+    vision = {names[id(p)].split(".")[0] for p in policy.frozen_parameters("vision")}
+    encoder = {names[id(p)].split(".")[0] for p in policy.frozen_parameters("encoder")}
+    assert vision == {"patch_embed", "image_pos", "vit", "vit_ln"}
+    assert encoder == vision | {"tok_emb", "prompt_pos", "encoder", "enc_ln"}  # the decoder and the heads train
+    with pytest.raises(ValueError, match="rl.freeze"):
+        policy.frozen_parameters("decoder")
+    policy.init_value_head()  # the model's own init: zero biases, small weights, so V starts near 0
+    assert all(float(m.bias.detach().abs().max()) == 0 for m in policy.value_head if isinstance(m, torch.nn.Linear))
+    assert float(policy.value_head[0].weight.detach().std()) == pytest.approx(0.02, rel=0.2)
