@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from magnified.rl.batch import rollouts_to_batch, shuffle_rewards
+from magnified.rl.diagnostics import VersionCosts
 from magnified.rl.update import RLFTLearner, frozen_copy, reset_value_head
 from magnified.io.archive import ArchiveWriter
 from magnified.io.checkpoint import checkpoint_dir, latest_checkpoint, load_optimizer_state, read_state, save_checkpoint
@@ -103,8 +104,9 @@ class RLFTWorker:
         self.learner = RLFTLearner(policy, frozen_copy(reference), self.cfg, step=step)
         if resume_from is not None and (Path(resume_from) / "optimizer.safetensors").exists():
             load_optimizer_state(resume_from, self.learner.optimizer)
-        self.max_steps = max_steps or self.cfg.rl.steps
+        self.max_steps = max_steps or self.cfg.rl.steps + self.cfg.rl.value_warmup_steps  # warm-up steps come first
         self.staleness = StalenessFilter(self.cfg.rl.max_policy_lag)
+        self.version_costs = VersionCosts(self.cfg.rl.max_policy_lag)
         self.stop_requested = False
         self.rollouts_seen = 0
         self.actors_seen: Counter[str] = Counter()
@@ -168,6 +170,7 @@ class RLFTWorker:
             bar.set_postfix(loss=f"{stats['total']:.3f}", kl=f"{stats['kl_per_token']:.4f}", v=self.version,
                             actors=len(self.actors_seen))
         bar.close()
+        self.log_versions(writer, self.version_costs.close_all())
         if self.step % self.cfg.rl.ckpt_every:  # the last step's checkpoint is not written yet
             self.save()
         log.info("trained %d steps in %.0f s on %d rollouts from %d actors", self.step, time.monotonic() - started,
@@ -205,7 +208,9 @@ class RLFTWorker:
                  rate: float) -> None:
         s = self.step
         for k, v in stats.items():
-            writer.add_scalar(f"loss/{k}" if not k.startswith("time_") else f"time/{k}", v, s)
+            tag = f"time/{k}" if k.startswith("time_") else f"diag/{k[5:]}" if k.startswith("diag_") else f"loss/{k}"
+            writer.add_scalar(tag, v, s)
+        self.log_versions(writer, self.version_costs.add(rollouts, self.version))
         terms: Counter[str] = Counter()
         for r in rollouts:
             terms.update(r.reward_terms)
@@ -222,6 +227,13 @@ class RLFTWorker:
         for reason, n in endpoint.rejected().items():
             writer.add_scalar(f"intake/rejected_{reason}", n, s)
         writer.add_scalar("policy_version", self.version, s)
+
+    @staticmethod
+    def log_versions(writer, closed: list[tuple[int, dict]]) -> None:
+        """The sampled cost of each closed policy version, at step = version."""
+        for version, costs in closed:
+            for k, v in costs.items():
+                writer.add_scalar(f"by_version/{k}", v, version)
 
 
 def main(args, cli_cfg: Config) -> int:

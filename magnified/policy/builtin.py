@@ -238,7 +238,7 @@ class BuiltinPolicy(Policy):
     def encode_image(self, images: torch.Tensor) -> torch.Tensor:
         """The vision part: images (B, H, W, 3) uint8 -> image tokens (B, N, D)."""
         s = self.shape
-        B, H, W, C = images.shape
+        H, W, C = images.shape[1:]
         if (H, W, C) != (s.raster_px, s.raster_px, 3):
             raise ValueError(f"images must be (B, {s.raster_px}, {s.raster_px}, 3), got {tuple(images.shape)}")
         x = images.to(self.image_pos.dtype).permute(0, 3, 1, 2) / 255.0  # (B, 3, H, W)

@@ -88,3 +88,17 @@ def test_truncated_importance_weights():
     out = rl_loss(logits, logits, torch.zeros(1, 2), actions, rewards, mask, alpha=0.0,
                   behaviour_logprobs=behaviour, importance_clip=2.0)
     assert out.importance_weight_mean.item() == pytest.approx((2.0 + 0.5 / 0.9) / 2, abs=1e-5)
+
+
+def test_exact_kl_gradient_is_the_closed_form_and_zero_at_the_reference():
+    torch.manual_seed(0)
+    logits = torch.randn(2, 3, 7, dtype=torch.float64, requires_grad=True)
+    ref = torch.randn(2, 3, 7, dtype=torch.float64)
+    actions = torch.zeros(2, 3, dtype=torch.int64)
+    ours = torch.autograd.grad(kl_to_reference(logits, ref, actions, "exact").sum(), logits)[0]
+    logp, logq = torch.log_softmax(logits, -1), torch.log_softmax(ref, -1)
+    autograd = torch.autograd.grad((logp.exp() * (logp - logq)).sum(), logits)[0]
+    torch.testing.assert_close(ours, autograd)
+    same = torch.randn(4, 5, 634, requires_grad=True)  # float32, a vocabulary of the built-in size
+    grad = torch.autograd.grad(kl_to_reference(same, same.detach().clone(), actions, "exact").sum(), same)[0]
+    assert float(grad.abs().max()) == 0.0, "at pi = pi_ref the KL moves nothing, not even by rounding"
