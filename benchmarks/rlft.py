@@ -285,6 +285,10 @@ def main() -> None:
             label = "freeze none, no shared pass (before)" if name == "unshared" else f"rl.freeze = {name}"
             print(f"  {label:38s} {step_s:7.3f} s/step  {rates['rollouts_per_s'][name]:7.2f} rollouts/s  "
                   f"{base / step_s:5.2f}x  (trials {', '.join(f'{t:.3f}' for t in rates['times'][name])})")
+        best = {name: min(t) for name, t in rates["times"].items()}
+        print(f"  freeze encoder vs before: {base / rates['step_s']['encoder']:.2f}x (medians), "
+              f"{best['unshared'] / best['encoder']:.2f}x (best trials); freeze none vs before: "
+              f"{base / rates['step_s']['none']:.2f}x, {best['unshared'] / best['none']:.2f}x", flush=True)
         if args.learner_only:
             enc = rates["rollouts_per_s"]["encoder"]
             print(json.dumps({"name": "rlft_learner_rollouts_per_s_freeze_encoder", "value": round(enc, 3),

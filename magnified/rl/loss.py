@@ -151,7 +151,8 @@ def rl_loss(
         raise ValueError(f"temperature must be > 0, not {temperature}")
     maskf = mask.float()
     batch = logits.shape[0]
-    logits, ref_logits = logits / temperature, ref_logits / temperature  # (B, L, V)
+    if temperature != 1.0:
+        logits, ref_logits = logits / temperature, ref_logits / temperature  # (B, L, V)
     logp, logp_all = token_logprobs(logits, actions)  # (B, L), (B, L, V)
 
     returns = rewards_to_go(rewards.float(), mask, gamma)  # (B, L)
@@ -183,7 +184,8 @@ def rl_loss(
     total = (1.0 - alpha) * pg + penalty
 
     n = maskf.sum().clamp(min=1)
-    entropy = -(logp_all.exp() * logp_all).sum(-1)  # (B, L)
+    with torch.no_grad():  # a diagnostic: no graph over (B, L, V)
+        entropy = -(logp_all.exp() * logp_all).sum(-1)  # (B, L)
     return RLLoss(
         total=total, pg=pg.detach(), kl=kl.detach(), value=value.detach(),
         entropy=((entropy * maskf).sum() / n).detach(),

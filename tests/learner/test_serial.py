@@ -66,3 +66,20 @@ def test_serial_resume_continues_the_same_run(tiny, tmp_path):
     full = [r.output_ids.tolist() for r in iter_archive(tmp_path / "full" / "rollouts")]
     split = [r.output_ids.tolist() for r in iter_archive(tmp_path / "split" / "rollouts")]
     assert split == full, "a resumed serial run samples exactly what the uninterrupted one did"
+
+
+def test_serial_rlft_with_a_frozen_encoder_and_a_value_warm_up(tiny, tmp_path):
+    """rl.freeze = encoder keeps the ViT, the prompt encoder and the token table as SFT left them; the
+    value warm-up step comes on top of rl.steps and moves only the value head."""
+    root, init = tiny
+    run("-m", "learner", "--serial", "--config", TINY, "--init", str(init), "--out", str(tmp_path / "frozen"),
+        "--scenes", str(root / "train" / "*"), "--set", "rl.freeze=encoder", "--set", "rl.value_warmup_steps=1",
+        "--set", "rl.steps=2")
+    state = read_state(latest_checkpoint(tmp_path / "frozen"))
+    assert state["step"] == 3, "1 warm-up step + rl.steps"
+    before = load_file(str(Path(init) / "model.safetensors"))
+    after = load_file(str(latest_checkpoint(tmp_path / "frozen") / "model.safetensors"))
+    frozen = ("patch_embed", "image_pos", "vit", "vit_ln", "tok_emb", "prompt_pos", "encoder", "enc_ln")
+    for name in before:
+        same = np.array_equal(before[name], after[name])
+        assert same == name.startswith(frozen) or name.startswith("value_head"), name
