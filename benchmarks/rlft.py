@@ -205,13 +205,14 @@ class UnsharedLearner(RLFTLearner):
 
 def learner_rates(config: str, ckpt: Path, scenes: str, steps: int, trials: int) -> dict:
     """Seconds per RLFTLearner.step on one fixed batch (no transport, no sampling) for each setting, `steps`
-    steps per trial, trials in alternating order (ABBA); rl.diagnostics_every = 0 in all of them."""
+    steps per trial, trials in alternating order (ABBA); rl.diagnostics_every = 0 but in the last setting (1)."""
     policy, reference, cfg, batch, _ = fixed_batch(config, ckpt, scenes)
-    settings = {"unshared": (UnsharedLearner, "none"), "none": (RLFTLearner, "none"),
-                "vision": (RLFTLearner, "vision"), "encoder": (RLFTLearner, "encoder")}
+    settings = {"unshared": (UnsharedLearner, "none", 0), "none": (RLFTLearner, "none", 0),
+                "vision": (RLFTLearner, "vision", 0), "encoder": (RLFTLearner, "encoder", 0),
+                "encoder+diagnostics": (RLFTLearner, "encoder", 1)}
     learners = {}
-    for name, (cls, freeze) in settings.items():
-        c = dataclasses.replace(cfg, rl=dataclasses.replace(cfg.rl, freeze=freeze, diagnostics_every=0))
+    for name, (cls, freeze, every) in settings.items():
+        c = dataclasses.replace(cfg, rl=dataclasses.replace(cfg.rl, freeze=freeze, diagnostics_every=every))
         learners[name] = cls(copy.deepcopy(policy), reference, c)
         learners[name].step(batch)  # warm-up
     times: dict[str, list[float]] = {name: [] for name in settings}
@@ -282,7 +283,8 @@ def main() -> None:
         print(f"learner on one fixed batch of {rates['batch']} ({args.learner_steps} steps x {args.learner_trials} "
               f"trials, median; load {os.getloadavg()[0]:.1f}):", flush=True)
         for name, step_s in rates["step_s"].items():
-            label = "freeze none, no shared pass (before)" if name == "unshared" else f"rl.freeze = {name}"
+            label = {"unshared": "freeze none, no shared pass (before)",
+                     "encoder+diagnostics": "rl.freeze = encoder, diagnostics_every 1"}.get(name, f"rl.freeze = {name}")
             print(f"  {label:38s} {step_s:7.3f} s/step  {rates['rollouts_per_s'][name]:7.2f} rollouts/s  "
                   f"{base / step_s:5.2f}x  (trials {', '.join(f'{t:.3f}' for t in rates['times'][name])})")
         best = {name: min(t) for name, t in rates["times"].items()}
