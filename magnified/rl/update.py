@@ -3,12 +3,13 @@ from __future__ import annotations
 
 import copy
 import time
+
 import torch
 
 from magnified.config import Config
+from magnified.rl.batch import RLBatch, rl_lr
 from magnified.rl.diagnostics import grad_cosine, halves
 from magnified.rl.loss import RLLoss, rl_loss
-from magnified.rl.batch import RLBatch, rl_lr
 
 
 def reset_value_head(policy: torch.nn.Module) -> None:
