@@ -148,6 +148,13 @@ class RLConfig(Section):
     advantage_norm: str = _f("batch", "advantage normalisation: batch (whiten over the batch's tokens, the paper's) | "
                                       "none | group (divide by each group's std; needs baseline = group)",
                              choices=("batch", "none", "group"))
+    freeze: str = _f("none", "train only the decoder and the value head: none | vision (the ViT is fixed) | encoder "
+                             "(the ViT, the prompt encoder and the token table); the reference shares that pass",
+                     choices=("none", "vision", "encoder"))
+    value_warmup_steps: int = _f(0, "first learner steps that train the value head only, on the init policy's "
+                                    "rollouts", ge=0)
+    diagnostics_every: int = _f(10, "steps between gradient diagnostics (the halves' policy-gradient cosine; one "
+                                    "more backward pass); 0 = off", ge=0)
     grad_clip: float = _f(1.0, "gradient-norm clip", gt=0)
     max_policy_lag: int = _f(4, "drop rollouts more than this many versions old", ge=0)
     sync_every: int = _f(1, "publish weights every N steps", ge=1)
