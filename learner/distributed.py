@@ -41,6 +41,8 @@ def check_world_size(cfg: Config, stage: str) -> None:
     key, batch = ("sft.batch_size", cfg.sft.batch_size) if stage == "sft" else ("rl.batch_size", cfg.rl.batch_size)
     if world < 1 or batch % world:
         raise ConfigError(f"{key} = {batch} does not split evenly over {world} ranks (torchrun --nproc-per-node)")
+    if world > 1 and stage == "rlft" and cfg.rl.value_warmup_steps > 0:  # DDP wants every parameter in each backward
+        raise ConfigError("rl.value_warmup_steps > 0 is not supported under torchrun yet: set it to 0")
 
 
 def restart_count() -> int:

@@ -42,9 +42,10 @@ class RLForward(nn.Module):
         super().__init__()
         self.policy = policy
 
-    def forward(self, images, prompt_ids, prompt_mask, actions, shared=None) -> tuple[torch.Tensor, torch.Tensor]:
-        kw = {} if shared is None else {"shared": shared}
-        out = self.policy(images, prompt_ids, prompt_mask, actions, **kw)
+    def forward(self, images, prompt_ids, prompt_mask, actions, policy_grad: bool = True,
+                **shared) -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.set_grad_enabled(policy_grad):  # off while the value head warms up
+            out = self.policy(images, prompt_ids, prompt_mask, actions, **shared)
         return out.logits, self.policy.value_head(out.hidden.detach()).squeeze(-1)  # (B, L, V), (B, L)
 
 
@@ -88,8 +89,8 @@ class RLFTLearner:
                                                 self.cfg.rl.freeze)
             kw = {} if shared is None else {"shared": shared}
             if warming:
-                return shared, None
-            return shared, self.reference(batch.images, batch.prompt_ids, batch.prompt_mask, batch.actions, **kw).logits
+                return kw, None
+            return kw, self.reference(batch.images, batch.prompt_ids, batch.prompt_mask, batch.actions, **kw).logits
 
     def step(self, batch: RLBatch, rows: Rows | None = None) -> dict[str, float]:
         """Train on one batch (rows: it is this rank's share of a data-parallel batch, see rl_loss); returns
@@ -109,9 +110,9 @@ class RLFTLearner:
         with autocast:
             shared, ref_logits = self.reference_pass(batch, warming)
         t1 = time.perf_counter()
-        with torch.set_grad_enabled(not warming), autocast:
+        with autocast:
             logits, values = self.train_forward(batch.images, batch.prompt_ids, batch.prompt_mask, batch.actions,
-                                                shared)
+                                                policy_grad=not warming, **shared)
         ref_logits = logits if ref_logits is None else ref_logits
         t2 = time.perf_counter()
         loss = rl_loss(logits, ref_logits, values, batch.actions, batch.rewards, batch.mask,
