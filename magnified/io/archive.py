@@ -9,6 +9,7 @@ import logging
 import os
 import re
 import sys
+import time
 from collections import Counter
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -38,6 +39,12 @@ _NO_SPACE = {errno.ENOSPC: " (disk full: no space left on the device; the comple
 
 
 # ----------------------------------------------------------------------------- writing
+
+
+def log_time_ns(r: RolloutData) -> int:
+    """A rollout's MCAP log time: the wall clock when its plan was sampled, or now if the sender left it unset."""
+    t = int(r.created_unix_ns)
+    return t if t > 0 else time.time_ns()
 
 
 class ArchiveWriter:
@@ -131,9 +138,9 @@ class ArchiveWriter:
                 if self._writer is None:  # the next file opens on its first message
                     self._open()
                 msg = r.to_proto()
-                t = int(r.created_unix_ns)
+                t = log_time_ns(r)
                 for topic, data in ((ROLLOUTS_TOPIC, msg.SerializeToString()),
-                                    (BEV_TOPIC, bev_image(r, msg.raster_png)), (PLAN_TOPIC, plan_scene(r))):
+                                    (BEV_TOPIC, bev_image(r, msg.raster_png, t)), (PLAN_TOPIC, plan_scene(r, t))):
                     self._writer.add_message(self._channels[topic], log_time=t, data=data, publish_time=t,
                                              sequence=self.messages_written)
                     self.messages_written += 1

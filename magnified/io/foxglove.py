@@ -66,22 +66,25 @@ def _cube(cube, box, rgba) -> None:
     cube.color.r, cube.color.g, cube.color.b, cube.color.a = rgba
 
 
-def bev_image(r: RolloutData, png: bytes) -> bytes:
-    """The /bev message: a foxglove.CompressedImage of the rollout's raster."""
+def bev_image(r: RolloutData, png: bytes, stamp_ns: int | None = None) -> bytes:
+    """The /bev message: a foxglove.CompressedImage of the rollout's raster, stamped `stamp_ns` (default:
+    the rollout's creation time)."""
     img = foxglove_messages()["foxglove.CompressedImage"](frame_id="bev", data=png, format="png")
-    _stamp(img.timestamp, r.created_unix_ns)
+    _stamp(img.timestamp, r.created_unix_ns if stamp_ns is None else stamp_ns)
     return img.SerializeToString()
 
 
-def plan_scene(r: RolloutData) -> bytes:
-    """The /plan message: a foxglove.SceneUpdate with the ego box, the plan polyline and the other agents."""
+def plan_scene(r: RolloutData, stamp_ns: int | None = None) -> bytes:
+    """The /plan message: a foxglove.SceneUpdate with the ego box, the plan polyline and the other agents,
+    stamped `stamp_ns` (default: the rollout's creation time)."""
     fox = foxglove_messages()
+    stamp_ns = r.created_unix_ns if stamp_ns is None else stamp_ns
     update = fox["foxglove.SceneUpdate"]()
     labels = {"actor": r.actor_id, "scene": r.scene_id, "policy_version": str(r.policy_version),
               "parse": r.parse_status, "reward": f"{float(r.token_rewards.sum()):.3f}"}
     for entity_id in ("ego", "plan", "agents"):
         entity = update.entities.add(frame_id="ego", id=entity_id)
-        _stamp(entity.timestamp, r.created_unix_ns)
+        _stamp(entity.timestamp, stamp_ns)
         for key, value in labels.items():
             entity.metadata.add(key=key, value=value)
         if entity_id == "ego":

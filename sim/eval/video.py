@@ -1,6 +1,7 @@
 """Closed-loop videos: BEV frames (map, agents, plan, executed path, log) written as MP4, and as MCAP for Foxglove."""
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import cv2
@@ -142,12 +143,15 @@ def scene_update(state: SimState, step: int, plans: tuple, stamp_ns: int) -> byt
     return update.SerializeToString()
 
 
-def write_mcap(path: str | Path, state: SimState, plans: tuple, images: list[np.ndarray], fps: int = FPS) -> Path:
+def write_mcap(path: str | Path, state: SimState, plans: tuple, images: list[np.ndarray], fps: int = FPS,
+               start_unix_ns: int | None = None) -> Path:
     """The scene as MCAP: /bev (foxglove.CompressedImage, each video frame as PNG) and /plan
-    (foxglove.SceneUpdate), one message each per step, log times from 0 at the start."""
+    (foxglove.SceneUpdate), one message each per step. Log times are wall-clock: the first step at
+    `start_unix_ns` (default: when the file is written), then 1/fps apart, so a viewer shows the real date
+    and the simulated seconds; the "scene" metadata records the start."""
     from mcap.writer import CompressionType, Writer
 
-
+    start = time.time_ns() if start_unix_ns is None else int(start_unix_ns)
     fox = foxglove_messages()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -159,9 +163,10 @@ def write_mcap(path: str | Path, state: SimState, plans: tuple, images: list[np.
         upd_schema = w.register_schema("foxglove.SceneUpdate", "protobuf", descriptor_set(fox["foxglove.SceneUpdate"]))
         bev = w.register_channel(BEV_TOPIC, "protobuf", img_schema)
         plan = w.register_channel(PLAN_TOPIC, "protobuf", upd_schema)
-        w.add_metadata("scene", {"scenario_id": state.log.scenario_id, "start_index": str(state.start)})
+        w.add_metadata("scene", {"scenario_id": state.log.scenario_id, "start_index": str(state.start),
+                                 "start_unix_ns": str(start)})
         for k, step in enumerate(range(state.start, state.timestep + 1)):
-            stamp = k * 1_000_000_000 // fps
+            stamp = start + k * 1_000_000_000 // fps
             ok, png = cv2.imencode(".png", cv2.cvtColor(images[k], cv2.COLOR_RGB2BGR))
             if not ok:
                 raise RuntimeError(f"{path}: PNG encoding failed at step {step}")
