@@ -1,8 +1,14 @@
-"""The Hugging Face backend: PaliGemma (or any image-text-to-text model) plus a value head, same Policy API."""
+"""The Hugging Face backend: PaliGemma (or any image-text-to-text model) plus a value head, same Policy API.
+
+`python -m magnified.policy.hf make-tiny OUT` writes a tiny random PaliGemma sized to the project's tokenizer,
+a local model for `model.backend=hf`.
+"""
 from __future__ import annotations
 
+import argparse
 import inspect
 import json
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -11,6 +17,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from magnified.config import ConfigError, add_config_args, config_from_args
+from magnified.inputs.tokenizer import TokenizerError, build_tokenizer
 from magnified.policy.base import ForwardOutput, Policy, SampleOutput, finish_sample, pick_token
 
 HF_CONFIG_FILE = "hf_config.json"  # the transformers model config, saved beside model.safetensors
@@ -240,3 +248,56 @@ def image_spec_from_pretrained(path: str, model_config: Any) -> tuple[ImageSpec,
     except (OSError, ValueError, AttributeError, TypeError):
         pass
     return ImageSpec(size, mean, std), model_config.image_token_id
+
+
+# ----------------------------------------------------------------------------- a tiny model for tests and trials
+
+
+def tiny_paligemma(vocab_size: int, seed: int = 0) -> nn.Module:
+    """A randomly initialised PaliGemma: 1-layer SigLIP (32 px, 8 px patches -> 16 image tokens) and a
+    2-layer Gemma of width 32; the image placeholder id lies just past the text vocabulary, as PaliGemma allows."""
+    tf = _transformers()
+    vision = {"model_type": "siglip_vision_model", "hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 1,
+              "num_attention_heads": 2, "image_size": 32, "patch_size": 8, "vision_use_head": False}
+    text = {"model_type": "gemma", "hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2,
+            "num_attention_heads": 2, "num_key_value_heads": 1, "head_dim": 16, "vocab_size": vocab_size}
+    conf = tf.PaliGemmaConfig(vision_config=vision, text_config=text, image_token_index=vocab_size, projection_dim=32,
+                              hidden_size=32, vocab_size=vocab_size)
+    with torch.random.fork_rng(devices=[]):  # seeded without touching the caller's random state
+        torch.manual_seed(seed)
+        return tf.PaliGemmaForConditionalGeneration(conf)
+
+
+def make_tiny(out: str | Path, tokenizer: Any, seed: int = 0) -> Path:
+    """Save tiny_paligemma(tokenizer's vocabulary) to `out` (config.json, model.safetensors) with the
+    tokenizer's tokenizer.json beside it; load it with model.backend=hf, model.hf_model_path=out."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"{out}: exists and is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    tiny_paligemma(tokenizer.vocab_size, seed).save_pretrained(str(out))
+    tokenizer.save(out)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m magnified.policy.hf", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    tiny = sub.add_parser("make-tiny", help="write a tiny random PaliGemma sized to the configured tokenizer")
+    tiny.add_argument("out", metavar="OUT", help="directory to write (created)")
+    tiny.add_argument("--seed", type=int, default=0, help="initialisation seed")
+    add_config_args(tiny)
+    args = parser.parse_args(argv)
+    try:
+        tokenizer = build_tokenizer(config_from_args(args).tokenizer)
+        out = make_tiny(args.out, tokenizer, args.seed)
+    except (ConfigError, TokenizerError, ImportError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {out}: a tiny random PaliGemma, vocabulary {tokenizer.vocab_size}; train it with\n"
+          f"  python -m learner --stage sft --set model.backend=hf --set model.hf_model_path={out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

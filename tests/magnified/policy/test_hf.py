@@ -9,22 +9,10 @@ transformers = pytest.importorskip("transformers")
 from magnified.policy.loading import load_checkpoint  # noqa: E402
 from magnified.io.checkpoint import save_checkpoint
 from magnified.config import load_config  # noqa: E402
-from magnified.policy.hf import HFPolicy  # noqa: E402
+from magnified.policy.hf import HFPolicy, tiny_paligemma  # noqa: E402
 from magnified.inputs.tokenizer import build_tokenizer  # noqa: E402
 
 torch.set_num_threads(1)
-
-
-def tiny_paligemma(vocab_size: int):
-    """A randomly initialised PaliGemma: 1-layer SigLIP (32 px, 8 px patches -> 16 image tokens) and a
-    2-layer Gemma; the image placeholder id lies just past the text vocabulary, as PaliGemma allows."""
-    conf = transformers.PaliGemmaConfig(
-        vision_config=dict(model_type="siglip_vision_model", hidden_size=32, intermediate_size=64, num_hidden_layers=1,
-                           num_attention_heads=2, image_size=32, patch_size=8, vision_use_head=False),
-        text_config=dict(model_type="gemma", hidden_size=32, intermediate_size=64, num_hidden_layers=2,
-                         num_attention_heads=2, num_key_value_heads=1, head_dim=16, vocab_size=vocab_size),
-        image_token_index=vocab_size, projection_dim=32, hidden_size=32, vocab_size=vocab_size)
-    return transformers.PaliGemmaForConditionalGeneration(conf)
 
 
 @pytest.fixture(scope="module")
@@ -103,3 +91,46 @@ def test_needs_a_model_path(setup):
     from magnified.policy.registry import build_policy
     with pytest.raises(ValueError, match="hf_model_path"):
         build_policy(dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, hf_model_path="")), tok)
+
+
+@pytest.mark.slow  # about 30 s: four real commands on the tiny model
+def test_make_tiny_then_sft_rlft_and_eval_with_the_hf_backend(tmp_path, capsys):
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from magnified.io.checkpoint import latest_checkpoint, read_state
+    from magnified.policy.hf import main as hf_main
+
+    root = Path(__file__).resolve().parents[3]
+    tiny, hf = str(root / "configs" / "tiny.toml"), ["--set", "model.backend=hf"]
+    assert hf_main(["make-tiny", str(tmp_path / "tiny"), "--config", tiny]) == 0
+    assert "model.hf_model_path=" in capsys.readouterr().out
+    assert {"config.json", "model.safetensors", "tokenizer.json"} <= {p.name for p in (tmp_path / "tiny").iterdir()}
+    assert hf_main(["make-tiny", str(tmp_path / "tiny" / "config.json")]) == 2  # a file, not a directory
+    assert capsys.readouterr().err.startswith("error: ")
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(root)}
+
+    def run(*args: str) -> str:
+        proc = subprocess.run([sys.executable, "-m", *args], env=env, cwd=root, capture_output=True, text=True,
+                              timeout=300, check=False)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        return proc.stdout
+
+    scenes = str(tmp_path / "scenes" / "*")
+    run("sim.make_scenes", "--config", tiny, "--out", str(tmp_path / "scenes"), "--num-scenes", "6", "--seed", "1")
+    run("learner", "--stage", "sft", "--config", tiny, *hf, "--set", f"model.hf_model_path={tmp_path / 'tiny'}",
+        "--scenes", scenes, "--eval-scenes", scenes, "--out", str(tmp_path / "sft"), "--max-steps", "2")
+    sft = latest_checkpoint(tmp_path / "sft")
+    assert (sft / "hf_config.json").is_file() and read_state(sft)["step"] == 2
+    run("learner", "--serial", "--config", tiny, "--init", str(sft), "--scenes", scenes, "--out",
+        str(tmp_path / "rlft"), "--max-steps", "1")
+    rlft = latest_checkpoint(tmp_path / "rlft")
+    assert read_state(rlft)["step"] == 1 and load_checkpoint(rlft, device="cpu").cfg.model.backend == "hf"
+    run("sim.closed_loop_eval", "--policy", str(rlft), "--config", tiny, "--scenes", scenes, "--num-scenes", "2",
+        "--out", str(tmp_path / "eval"))
+    metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    assert metrics["num_scenes"] == 2 and metrics["config"]["policy"] == str(rlft)
