@@ -49,7 +49,7 @@ class Drained(subprocess.Popen):
         self._reader.start()
 
     def _read(self) -> None:
-        for chunk in iter(lambda: self.stdout.read(4096), ""):
+        for chunk in iter(self.stdout.readline, ""):  # a line at a time (\r ends one too): no waiting for 4 KiB
             self._chunks.append(chunk)
 
     def output(self) -> str:

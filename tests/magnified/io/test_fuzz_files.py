@@ -11,6 +11,7 @@ import json
 import pickle
 import shutil
 import tempfile
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -18,32 +19,14 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from tests.fuzzing import mutated
+
 FUZZ = settings(max_examples=120, derandomize=True, database=None, deadline=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 ROOT = Path(__file__).resolve().parents[3]
 
 
 # ----------------------------------------------------------------------------- mutations
-
-
-@st.composite
-def mutated(draw, data: bytes, insert: bool = True) -> bytes:
-    """`data` with byte flips, a truncation at a random offset, or inserted bytes (never unchanged).
-
-    insert=False keeps the length (for files whose numbers must not grow, e.g. a config's model size).
-    """
-    kinds = ["flip", "truncate", "insert"] if insert else ["flip", "truncate"]
-    kind = draw(st.sampled_from(kinds))
-    buf = bytearray(data)
-    if kind == "flip":
-        for _ in range(draw(st.integers(1, 4))):
-            buf[draw(st.integers(0, len(buf) - 1))] ^= draw(st.integers(1, 255))
-    elif kind == "truncate":
-        del buf[draw(st.integers(0, len(buf) - 1)):]
-    else:
-        at = draw(st.integers(0, len(buf)))
-        buf[at:at] = draw(st.binary(min_size=1, max_size=64))
-    return bytes(buf)
 
 
 @st.composite
@@ -272,3 +255,119 @@ def test_weights_header_nesting_bomb_is_refused():
         safetensors_header(len(header).to_bytes(8, "little") + header)
     meta = json.dumps({"__metadata__": {"format": "magnified-weights-1"}}).encode()
     assert safetensors_header(len(meta).to_bytes(8, "little") + meta)["__metadata__"]["format"]
+
+
+# ----------------------------------------------------------------------------- a thousand files at once
+
+FILE_FLOOD = 1_000
+
+
+@functools.cache
+def small_shard() -> tuple[bytes, tuple[int, ...]]:
+    """(bytes, record offsets) of a real TFRecord shard of 3 small Scenario records (fast to decode)."""
+    import numpy as np
+
+    from sim.scenes.tfrecord import write_records
+    from sim.scenes.womd import encode_scene
+    from tests.sim.scenes.test_womd import random_scene
+
+    rng = np.random.default_rng(0)
+    records = [encode_scene(random_scene(rng, num_tracks=3, num_steps=11, scenario_id=f"small-{i}")) for i in range(3)]
+    with tempfile.TemporaryDirectory() as tmp:
+        offsets = write_records(Path(tmp) / "small.tfrecord", records)
+        return (Path(tmp) / "small.tfrecord").read_bytes(), tuple(offsets)
+
+
+@st.composite
+def huge_record_length(draw, data: bytes, offsets: tuple[int, ...]) -> bytes:
+    """A shard with one record's uint64 length set huge or random, its length CRC fixed up or not."""
+    from sim.scenes.tfrecord import masked_crc32c
+
+    at = draw(st.sampled_from(offsets))
+    header = draw(st.sampled_from([2**32, 2**40, 2**63 - 1, 2**64 - 1]) | st.integers(0, 2**64 - 1)).to_bytes(8, "little")
+    if draw(st.booleans()):  # consistent: only the size check stands between it and a huge read
+        header += masked_crc32c(header).to_bytes(4, "little")
+    return data[:at] + header + data[at + len(header):]
+
+
+def _read_shard(path: Path) -> str:
+    from sim.scenes.tfrecord import BadRecords, TFRecordError
+    from sim.scenes.womd import ScenarioDecodeError, iter_scenes
+
+    bad = BadRecords()
+    skipped = list(iter_scenes(str(path), skip_bad=True, bad=bad))  # never raises
+    assert len(skipped) <= 3 and all(str(path) in m for m in bad.messages)
+    try:
+        scenes = list(iter_scenes(str(path)))
+    except (TFRecordError, ScenarioDecodeError) as e:
+        assert str(path) in str(e), e
+        return "refused"
+    return "read" if len(scenes) == 3 else "valid prefix"
+
+
+def _read_archive(path: Path) -> str:
+    from magnified.io.archive import ArchiveError, iter_archive, summarize
+
+    lenient = [r.scene_id for r in iter_archive(path)]  # never raises: the valid prefix
+    summarize(path)
+    try:
+        strict = [r.scene_id for r in iter_archive(path, strict=True)]
+    except ArchiveError as e:
+        assert str(path) in str(e), e
+        return "refused"
+    assert strict == lenient
+    return "read" if len(strict) == len(clean_archive()[1]) else "valid prefix"
+
+
+def _load_checkpoint(d: Path, damage: tuple[str, bytes]) -> str:
+    from magnified.io.checkpoint import CheckpointError
+    from magnified.policy.loading import load_checkpoint
+
+    for file, clean in clean_checkpoint().items():
+        (d / file).write_bytes(damage[1] if file == damage[0] else clean)
+    try:
+        load_checkpoint(d, device="cpu")
+    except CheckpointError as e:  # the project's own error: nothing else may escape
+        assert str(d) in str(e), e
+        return "refused"
+    return "loaded"
+
+
+@pytest.mark.timeout(300)
+def test_a_thousand_mutated_files_are_read_or_refused(tmp_path):
+    """Hypothesis picks the kind and the damage of 1,000 files: TFRecord shards of Scenarios (sim.scenes.tfrecord,
+    sim.scenes.womd), MCAP archives (magnified.io.archive), checkpoints (magnified.policy.loading). Each reads
+    (whole or its valid prefix) or raises its reader's own error naming the file; nothing else escapes."""
+    from tests.fuzzing import for_each_example
+
+    shard, offsets = small_shard()
+    archive = clean_archive()[0]
+    ckpt = tmp_path / "step_0000001"
+    ckpt.mkdir()
+    files = st.one_of(
+        mutated(shard).map(lambda d: ("tfrecord", d)), huge_record_length(shard, offsets).map(lambda d: ("tfrecord", d)),
+        mutated(archive).map(lambda d: ("mcap", d)), huge_mcap_length(archive).map(lambda d: ("mcap", d)),
+        damaged_checkpoint().map(lambda d: ("checkpoint", d)))
+    outcomes: Counter = Counter()
+
+    def check(example) -> None:
+        kind, damage = example
+        with no_unpickling():
+            if kind == "checkpoint":
+                outcome = _load_checkpoint(ckpt, damage)
+            else:
+                path = tmp_path / ("scenes.tfrecord" if kind == "tfrecord" else "rollouts-0000.mcap")
+                path.write_bytes(damage)
+                outcome = (_read_shard if kind == "tfrecord" else _read_archive)(path)
+        outcomes[kind, outcome] += 1
+
+    examples = for_each_example(files, FILE_FLOOD, check)
+    by_kind = Counter()
+    for (kind, _), n in outcomes.items():
+        by_kind[kind] += n
+    print(f"\nfuzz files: {examples} mutated files: " + ", ".join(
+        f"{kind} {by_kind[kind]} (" + ", ".join(f"{o} {n}" for (k, o), n in sorted(outcomes.items()) if k == kind) + ")"
+        for kind in ("tfrecord", "mcap", "checkpoint")))
+    assert examples == FILE_FLOOD == sum(outcomes.values())
+    assert all(by_kind[kind] >= FILE_FLOOD // 10 for kind in ("tfrecord", "mcap", "checkpoint")), by_kind
+    assert all(outcomes[kind, "refused"] > 0 for kind in by_kind), outcomes  # the readers did refuse

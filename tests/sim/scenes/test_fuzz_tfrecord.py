@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from sim.scenes.synthetic.generate import generate_scenes
 from sim.scenes.tfrecord import BadRecords, TFRecordError, iter_records, masked_crc32c, write_records
 from sim.scenes.womd import SceneDataset, ScenarioDecodeError, encode_scene, iter_scenes
-from tests.magnified.io.test_fuzz_files import mutated
+from tests.fuzzing import mutated
 from tests.sim.scenes.test_womd import random_scene
 
 FUZZ = settings(max_examples=120, derandomize=True, database=None, deadline=None,
