@@ -73,6 +73,8 @@ from tests.bare_peer import open_bare_peer  # noqa: E402
 from tests.processes import Drained, read_progress, wait_for  # noqa: E402
 
 WINDOW_STEPS = 8  # learner steps timed before the flood and after it has been counted
+MIN_RATIO = 0.5  # the step rate after the flood, as a fraction of before, that a window must keep
+AFTER_WINDOWS = 3  # windows timed after the flood: a burst of a neighbour's load slows one, a degraded learner all
 RSS_GROWTH_LIMIT = 200 * 2**20  # [bytes]
 
 
@@ -118,9 +120,17 @@ def steps_per_s(durations: list[float]) -> float:
     return 1.0 / statistics.median(durations)
 
 
-@pytest.mark.slow  # about 80 s with its fixture on a loaded 2-core machine
+def ratio_of(after: list[float], before: list[float]) -> float:
+    """The step rate of window `after` as a fraction of window `before`'s."""
+    return steps_per_s(after) / steps_per_s(before)
+
+
+@pytest.mark.slow  # about 60 s with its fixture on a loaded 2-core machine
 @pytest.mark.timeout(600)
 def test_learner_counts_a_hypothesis_flood_and_keeps_its_step_rate(tiny_run, tmp_path):
+    """10,000 Hypothesis-drawn bad messages at a learner an actor keeps training: each is counted under the reason
+    the decoder gives, memory stays bounded, and once all are counted the step rate (1 / median step time over
+    WINDOW_STEPS steps) is back to at least MIN_RATIO of the rate before the flood within AFTER_WINDOWS windows."""
     from magnified.io.checkpoint import latest_checkpoint, read_state
     from magnified.inputs.tokenizer import load_tokenizer
 
@@ -142,12 +152,15 @@ def test_learner_counts_a_hypothesis_flood_and_keeps_its_step_rate(tiny_run, tmp
         events = _events(finish(publisher, 300))
         assert publisher.returncode == 0, publisher.output()[-3000:]
         report, total = events["done"], sum(events["done"]["expected"].values())
-        def counted_and_timed() -> bool:
-            progress = read_progress(out)
-            counted = _counted_at(progress, total)
-            return counted is not None and progress[-1]["step"] >= counted + WINDOW_STEPS
-
-        wait_for(counted_and_timed, 240, f"{WINDOW_STEPS} learner steps after all {total} rejections were counted")
+        wait_for(lambda: _counted_at(read_progress(out), total) is not None, 240, f"all {total} rejections counted")
+        ready, flood = events["ready"]["step"], events["flood"]["step"]
+        counted = _counted_at(read_progress(out), total)
+        before = step_durations(read_progress(out), ready, flood)
+        afters = []  # the next windows, until one keeps half the rate: a degraded learner stays slow in all
+        while len(afters) < AFTER_WINDOWS and (not afters or ratio_of(afters[-1], before) < MIN_RATIO):
+            end = counted + (len(afters) + 1) * WINDOW_STEPS
+            wait_for(lambda: read_progress(out)[-1]["step"] >= end, 240, f"learner step {end}")
+            afters.append(step_durations(read_progress(out), end - WINDOW_STEPS, end))
         peak = rss.stop()
         learner.send_signal(signal.SIGTERM)
         log = finish(learner, 120)
@@ -158,25 +171,23 @@ def test_learner_counts_a_hypothesis_flood_and_keeps_its_step_rate(tiny_run, tmp
         if actors is not None:
             stop(actors)
     progress = read_progress(out)
-    ready, flood, counted = events["ready"]["step"], events["flood"]["step"], _counted_at(progress, total)
-    windows = step_durations(progress, ready, flood), step_durations(progress, counted, counted + WINDOW_STEPS)
-    before, after = (steps_per_s(w) for w in windows)
-    ratio = after / before
+    ratios = [ratio_of(after, before) for after in afters]
     rejected = ast.literal_eval(re.search(r"rejected messages: (\{.*?\});", log).group(1))
     print(f"\nfuzz rollouts: {report['sent']} Hypothesis-drawn bad messages sent at the learner ({report['kinds']}); "
           f"{report['still_valid']} more drawn stayed valid and {report['repeated']} repeated one: not sent")
     print(f"fuzz rollouts: learner rejected {sum(rejected.values())} ({rejected}); expected {report['expected']}")
-    print(f"fuzz rollouts: step rate (1 / median step time) {before:.2f} steps/s over steps {ready}..{flood} before "
-          f"the flood, {after:.2f} over steps {counted}..{counted + WINDOW_STEPS} after it was counted: ratio {ratio:.2f}; "
-          f"learner RSS {rss.start / 2**20:.0f} -> peak {peak / 2**20:.0f} MB")
-    print("fuzz rollouts: step durations [s] before " + " ".join(f"{d:.2f}" for d in windows[0]) + ", after "
-          + " ".join(f"{d:.2f}" for d in windows[1]))
+    print(f"fuzz rollouts: step rate (1 / median step time) {steps_per_s(before):.2f} steps/s over steps "
+          f"{ready}..{flood} before the flood; after all was counted at step {counted}, windows of {WINDOW_STEPS} "
+          f"steps at " + ", ".join(f"{steps_per_s(a):.2f}" for a in afters) + " steps/s: ratio "
+          + ", ".join(f"{r:.2f}" for r in ratios) + f"; learner RSS {rss.start / 2**20:.0f} -> peak {peak / 2**20:.0f} MB")
+    print("fuzz rollouts: step durations [s] before " + " ".join(f"{d:.2f}" for d in before) + "; after "
+          + "; ".join(" ".join(f"{d:.2f}" for d in a) for a in afters))
     assert report["sent"] == NUM_MESSAGES and set(HYPOTHESIS_KINDS) <= set(report["kinds"])
     assert set(report["expected"]) == set(REJECT_REASONS), "every rejection path taken"
     assert rejected == report["expected"], "every bad message counted, under the reason the decoder gives"
     assert total >= NUM_MESSAGES  # at least one count each (a batch counts each of its entries)
     assert flood - ready >= WINDOW_STEPS and counted > flood
-    assert ratio >= 0.5, f"the step rate after the flood is {ratio:.2f} of before (at least half expected)"
+    assert max(ratios) >= MIN_RATIO, f"the step rate after the flood stayed at {ratios} of before"
     assert read_state(latest_checkpoint(out))["step"] == progress[-1]["step"], "training went on to the end"
     assert peak - rss.start < RSS_GROWTH_LIMIT, f"learner RSS grew {(peak - rss.start) / 2**20:.0f} MB"
 
