@@ -1,4 +1,4 @@
-"""Shared fuzzing helpers: Hypothesis byte mutations, and drawing many examples with Hypothesis's own engine.
+"""Fuzzing tools shared by the fuzz tests: Hypothesis byte mutations, and many examples from Hypothesis's engine.
 
 Light imports only (hypothesis), so a child process that generates fuzz (a publisher) starts fast.
 """
