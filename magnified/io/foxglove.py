@@ -75,14 +75,15 @@ def bev_image(r: RolloutData, png: bytes, stamp_ns: int | None = None) -> bytes:
 
 
 def plan_scene(r: RolloutData, stamp_ns: int | None = None) -> bytes:
-    """The /plan message: a foxglove.SceneUpdate with the ego box, the plan polyline and the other agents,
-    stamped `stamp_ns` (default: the rollout's creation time)."""
+    """The /plan message: a foxglove.SceneUpdate with the ego box, the plan polyline, the other agents and,
+    for a closed-loop rollout, the path executed on the plan (cyan), stamped `stamp_ns` (default: the rollout's creation time)."""
     fox = foxglove_messages()
     stamp_ns = r.created_unix_ns if stamp_ns is None else stamp_ns
     update = fox["foxglove.SceneUpdate"]()
     labels = {"actor": r.actor_id, "scene": r.scene_id, "policy_version": str(r.policy_version),
               "parse": r.parse_status, "reward": f"{float(r.token_rewards.sum()):.3f}"}
-    for entity_id in ("ego", "plan", "agents"):
+    entities = ("ego", "plan", "agents") + (("executed",) if len(r.executed_xy) else ())
+    for entity_id in entities:
         entity = update.entities.add(frame_id="ego", id=entity_id)
         _stamp(entity.timestamp, stamp_ns)
         for key, value in labels.items():
@@ -92,6 +93,12 @@ def plan_scene(r: RolloutData, stamp_ns: int | None = None) -> bytes:
         elif entity_id == "agents":
             for box in r.agent_boxes:
                 _cube(entity.cubes.add(), box, (0.2, 0.4, 1.0, 0.8))
+        elif entity_id == "executed":  # closed loop: the path driven on this plan, beside the plan
+            line = entity.lines.add(type=0, thickness=0.2, scale_invariant=False)
+            line.pose.orientation.w = 1.0
+            for x, y in [(0.0, 0.0)] + r.executed_xy.tolist():
+                line.points.add(x=x, y=y, z=0.15)
+                line.colors.add(r=0.1, g=0.9, b=1.0, a=1.0)
         else:
             line = entity.lines.add(type=0, thickness=0.3, scale_invariant=False)
             line.pose.orientation.w = 1.0

@@ -6,10 +6,11 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
 from mcap.reader import make_reader
 
 from magnified.io.archive import ArchiveWriter, archive_files
-from magnified.io.foxglove import classes_from_schema
+from magnified.io.foxglove import classes_from_schema, foxglove_messages, plan_scene
 from magnified.io.rollout import example_rollout
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -105,3 +106,16 @@ def test_archive_log_times_are_the_wall_clock_of_sampling(tmp_path):
         if channel.topic == "/rollouts":
             by_scene[schemas[channel.topic].FromString(message.data).scene_id] = message.log_time
     assert [by_scene[r.scene_id] for r in sampled] == [r.created_unix_ns for r in sampled]
+
+
+def test_a_closed_loop_plan_draws_its_executed_path_beside_the_plan():
+    driven = np.array([[1.0, 0.0], [2.0, 0.1], [3.0, 0.3]], np.float32)
+    r = dataclasses.replace(example_rollout(3), mode="closed_loop", episode_id="e", replan_index=1,
+                            executed_xy=driven)
+    scene = foxglove_messages()["foxglove.SceneUpdate"].FromString(plan_scene(r))
+    entities = {e.id: e for e in scene.entities}
+    assert set(entities) == {"ego", "plan", "agents", "executed"}
+    points = [(p.x, p.y) for p in entities["executed"].lines[0].points]
+    np.testing.assert_allclose(points, [(0.0, 0.0)] + driven.tolist(), atol=1e-6)
+    open_loop = foxglove_messages()["foxglove.SceneUpdate"].FromString(plan_scene(example_rollout(3)))
+    assert {e.id for e in open_loop.entities} == {"ego", "plan", "agents"}
