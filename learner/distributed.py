@@ -6,7 +6,7 @@ archives. Each update's global batch is split into equal row shares, gradients a
 the losses are scaled so that the averaged gradient is the one a single process gets on the whole batch
 (checked by tests/learner/test_distributed.py). Batches travel as tensors (broadcast and scatter), never
 pickled. A rank that dies takes the job down: torchrun stops the others, and a restart resumes from the
-newest checkpoint (docs/multi_machine.md).
+newest checkpoint (docs/multi-machine.md).
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""docs/multi_machine.md's router recipe on loopback: a TLS + password + ACL router, the learner and 2 actors as
+"""docs/multi-machine.md's router recipe on loopback: a TLS + password + ACL router, the learner and 2 actors as
 its clients, and an actor with a wrong password that the router refuses."""
 from __future__ import annotations
 
