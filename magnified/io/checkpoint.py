@@ -99,7 +99,8 @@ def verify_checkpoint(directory: str | Path) -> None:
     d = Path(directory)
     path = d / MANIFEST
     if not path.is_file():
-        raise CheckpointError(f"checkpoint {d} is unfinished: no {MANIFEST} (its writer stopped before the end)")
+        raise CheckpointError(f"checkpoint {d} is unfinished: no {MANIFEST} (its writer stopped before the end, or "
+                              f"it predates checksummed checkpoints)")
     try:
         sums = json.loads(path.read_text())["sha256"]
         if not isinstance(sums, dict) or not all(isinstance(v, str) for v in sums.values()):
