@@ -22,6 +22,7 @@ from magnified.policy.base import sft_loss
 from magnified.policy.registry import build_policy
 from magnified.inputs.tokenizer import build_tokenizer
 from sim.scenes.womd import SceneDataset
+from magnified.errors import run_command
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = str(ROOT / "configs" / "tiny.toml")
@@ -167,12 +168,12 @@ def test_resume_without_checkpoint_and_no_arg_learner(tmp_path, monkeypatch, cap
                        capture_output=True, text=True, timeout=120)
     assert r.returncode != 0 and "no checkpoint under" in r.stderr
     monkeypatch.chdir(tmp_path)  # no runs/sft here
-    assert learner_main([]) == 2
+    assert run_command(learner_main, []) == 2
     err = capsys.readouterr().err
     assert "python -m learner --stage sft" in err and "python -m sim.make_scenes" in err
     assert learner_main(["--help-config"]) == 0
     assert "sft.lr_peak" in capsys.readouterr().out
-    assert learner_main(["--stage", "sft", "--set", "sft.nope=1"]) == 2
+    assert run_command(learner_main, ["--stage", "sft", "--set", "sft.nope=1"]) == 2
     assert "sft.nope" in capsys.readouterr().err
 
 

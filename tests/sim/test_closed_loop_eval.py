@@ -11,6 +11,7 @@ import torch
 
 from sim import closed_loop_eval
 from sim.scenes.womd import write_scenes
+from magnified.errors import run_command
 from tests.fixtures import AgentSpec, lead_braking_scene, scene_offroad_at, straight_road_scene
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -80,14 +81,15 @@ def test_cli_subprocess_writes_a_playable_mp4_and_a_foxglove_mcap(scenes_dir, tm
             break
 
 
-def test_without_a_checkpoint_it_says_how_to_make_one(tmp_path, monkeypatch):
+def test_without_a_checkpoint_it_says_how_to_make_one(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
-    with pytest.raises(SystemExit, match="python -m learner --stage rlft"):
-        closed_loop_eval.main([])
+    assert run_command(closed_loop_eval.main, []) == 2
+    assert "python -m learner --stage rlft" in capsys.readouterr().err
 
 
 def test_unknown_policy_is_a_clear_error(scenes_dir, tmp_path, capsys):
-    rc = closed_loop_eval.main(["--policy", str(tmp_path / "nope"), "--scenes", str(scenes_dir), "--out", str(tmp_path)])
+    rc = run_command(closed_loop_eval.main, ["--policy", str(tmp_path / "nope"), "--scenes", str(scenes_dir), "--out",
+                                             str(tmp_path)])
     assert rc == 2 and "neither one of log, constant_velocity" in capsys.readouterr().err
 
 
