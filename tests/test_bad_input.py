@@ -11,6 +11,13 @@ from pathlib import Path
 
 import pytest
 
+from actors.__main__ import main as actors_main
+from learner.__main__ import main as learner_main
+from magnified.errors import run_command
+from sim.closed_loop_eval import main as eval_main
+from sim.compare import main as compare_main
+from sim.make_scenes import main as make_scenes_main
+from sim.scenes.cli import main as scenes_main
 from tests.processes import ROOT, TINY, env, free_port, make_tiny_run, start_learner, stop, transport_args, wait_for
 
 PY = sys.executable
@@ -44,6 +51,22 @@ def one_error_line(cmd: list[str], timeout: float = 120) -> str:
 
 def learner(*args: str) -> list[str]:
     return [PY, "-m", "learner", "--config", TINY, *args]
+
+
+COMMANDS = {"learner": learner_main, "actors": actors_main, "sim.closed_loop_eval": eval_main,
+            "sim.scenes": scenes_main, "sim.compare": compare_main, "sim.make_scenes": make_scenes_main}
+
+
+def one_error_line_in_process(cmd: list[str], capsys) -> str:
+    """The same check as one_error_line, running the command's main in this process (no interpreter start)."""
+    assert cmd[:2] == [PY, "-m"]
+    capsys.readouterr()
+    rc = run_command(COMMANDS[cmd[2]], cmd[3:])
+    out = capsys.readouterr()
+    text = out.out + out.err
+    errors = [line for line in text.splitlines() if line.startswith("error:")]
+    assert rc == 2 and "Traceback" not in text and len(errors) == 1, (rc, text[-3000:])
+    return errors[0]
 
 
 def evaluate(policy, scenes, out, *args: str) -> list[str]:
@@ -90,11 +113,17 @@ CASES = {  # name: (command from (root, checkpoint), what the error line must co
 }
 
 
+IN_A_PROCESS = ("actors, no learner", "corrupt shard, learner")  # the rest run in-process, to save interpreter starts
+
+
 @pytest.mark.parametrize("case", list(CASES))
-def test_bad_input_gives_one_error_line(run, case):
+def test_bad_input_gives_one_error_line(run, case, capsys):
     root, ckpt = run
     make, expected = CASES[case]
-    assert expected in one_error_line(make(root, ckpt))
+    if case in IN_A_PROCESS:  # actor children report to their parent; and one learner as a real process
+        assert expected in one_error_line(make(root, ckpt))
+    else:
+        assert expected in one_error_line_in_process(make(root, ckpt), capsys)
 
 
 def test_a_flipped_byte_in_a_checkpoint_is_refused_by_learner_and_evaluator(run, tmp_path):
