@@ -1,4 +1,6 @@
-"""Benchmark: distributed RLFT rollouts/s into the learner with 2 actor processes vs 1, and the learner step's time split."""
+"""Benchmark: distributed RLFT rollouts/s into the learner with 2 actor processes vs 1, and the learner step's time
+split; --learner-only: the learner on a fixed batch by rl.freeze; --actor-modes: one actor's rollouts/s closed loop
+against open loop."""
 from __future__ import annotations
 
 import argparse
@@ -33,6 +35,7 @@ from magnified.config import rlft_config
 from magnified.policy.planner import ModelPlanner
 from magnified.rl.rewards import Reward
 from magnified.rl.scoring import collect_rollouts
+from sim.rollouts import collect
 from sim.scenes.womd import SceneDataset
 
 TINY = ROOT / "configs" / "tiny.toml"
@@ -247,6 +250,26 @@ def time_split(config: str, ckpt: Path, scenes: str, steps: int) -> dict:
             "step_s": statistics.mean(totals), **mean}
 
 
+def actor_rates(config: str, ckpt: Path, scenes: str, num_scenes: int, trials: int) -> dict:
+    """Rollouts/s one actor makes in-process from `num_scenes` scenes, open loop (one plan per sample) against
+    closed loop (a plan per sample and re-plan, and the simulation), alternating order; medians."""
+    loaded = load_checkpoint(ckpt)
+    cfg = rlft_config(loaded.cfg, load_config(config))
+    planner, reward = ModelPlanner(loaded.policy, loaded.tokenizer, cfg), Reward(cfg.reward)
+    dataset = SceneDataset(scenes)
+    picks = [dataset[i % len(dataset)] for i in range(num_scenes)]
+    rates: dict[str, list[float]] = {"open_loop": [], "closed_loop": []}
+    collect(planner, reward, picks[:1], cfg, run="bench", actor_id="bench-0", policy_version=0, seed=0)  # warm-up
+    for trial in range(trials):
+        for mode in (("open_loop", "closed_loop") if trial % 2 == 0 else ("closed_loop", "open_loop")):
+            c = dataclasses.replace(cfg, actor=dataclasses.replace(cfg.actor, mode=mode))
+            t = time.perf_counter()
+            made = collect(planner, reward, picks, c, run="bench", actor_id="bench-0", policy_version=0, seed=trial,
+                           generator=torch.Generator().manual_seed(trial))
+            rates[mode].append(len(made) / (time.perf_counter() - t))
+    return {mode: statistics.median(r) for mode, r in rates.items()} | {"trials": rates}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--config", default="configs/default.toml", help="learner/actor config (rl, actor sections)")
@@ -260,6 +283,8 @@ def main() -> None:
     p.add_argument("--learner-only", action="store_true", help="only the learner's rollouts/s by rl.freeze (no actors)")
     p.add_argument("--learner-steps", type=int, default=3, help="learner steps per setting and trial (fixed batch)")
     p.add_argument("--learner-trials", type=int, default=4, help="trials per setting, in alternating order; median")
+    p.add_argument("--actor-modes", action="store_true", help="only one actor's rollouts/s, closed loop against open loop")
+    p.add_argument("--actor-scenes", type=int, default=8, help="scenes per actor batch for --actor-modes")
     args = p.parse_args()
     torch.set_num_threads(1)  # as OMP_NUM_THREADS=1 in the learner process
     config = str(Path(args.config).resolve())
@@ -278,6 +303,16 @@ def main() -> None:
             sys.exit(f"no scenes: pass --scenes, or make {DEFAULT_SCENES} with `python -m sim.make_scenes`")
         print(f"checkpoint {ckpt}; scenes {scenes}; config {args.config}; {os.cpu_count()} CPUs", flush=True)
 
+        if args.actor_modes:
+            a = actor_rates(config, ckpt, scenes, args.actor_scenes, args.learner_trials)
+            print(f"one actor, {args.actor_scenes} scenes a batch ({args.learner_trials} trials, median; load "
+                  f"{os.getloadavg()[0]:.1f}): open loop {a['open_loop']:.2f} rollouts/s, closed loop "
+                  f"{a['closed_loop']:.2f} rollouts/s (trials {a['trials']})")
+            print(json.dumps({"name": "actor_rollouts_per_s_closed_loop", "value": round(a["closed_loop"], 3),
+                              "unit": "rollouts/s", "baseline": "open-loop actor, same scenes and checkpoint",
+                              "baseline_value": round(a["open_loop"], 3),
+                              "ratio": round(a["closed_loop"] / a["open_loop"], 3)}))
+            return
         rates = learner_rates(config, ckpt, scenes, args.learner_steps, args.learner_trials)
         base = rates["step_s"]["unshared"]
         print(f"learner on one fixed batch of {rates['batch']} ({args.learner_steps} steps x {args.learner_trials} "
