@@ -16,7 +16,7 @@ import dataclasses
 
 import numpy as np
 
-from magnified.config import Config
+from magnified.config import Config, ConfigError
 from magnified.io.rollout import RolloutData
 from magnified.metrics.planning import PlanCosts
 from magnified.policy.base import PlanResult
@@ -34,7 +34,7 @@ def closed_loop_settings(cfg: Config, seed: int) -> EvalSettings:
     """The re-plan loop an actor drives: actor.replan_every, actor.agents, eval.dynamics."""
     s = steps_per_waypoint(cfg)
     if cfg.actor.replan_every % s:
-        raise ValueError(f"actor.replan_every = {cfg.actor.replan_every} must be a multiple of the {s} steps per "
+        raise ConfigError(f"actor.replan_every = {cfg.actor.replan_every} must be a multiple of the {s} steps per "
                          f"waypoint, so a re-plan falls between waypoints")
     return EvalSettings(cfg.actor.replan_every, cfg.actor.agents, cfg.eval.dynamics, simulator.HORIZON_STEPS,
                         cfg.trajectory.sim_hz, seed)

@@ -6,7 +6,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from magnified.config import load_config
+from magnified.config import ConfigError, load_config
 from magnified.inputs.codec import encode_plan, upsample
 from magnified.inputs.tokenizer import build_tokenizer
 from magnified.io.rollout import RolloutData, RolloutLimits
@@ -70,7 +70,7 @@ def test_costs_land_on_the_executed_segment_and_come_back_as_return_to_go(planne
 
 def test_replan_every_must_fall_between_waypoints(planner):
     cfg = dataclasses.replace(planner.cfg, actor=dataclasses.replace(planner.cfg.actor, replan_every=7))
-    with pytest.raises(ValueError, match="multiple"):
+    with pytest.raises(ConfigError, match="multiple"):
         collect_closed_loop_rollouts(planner, Reward(cfg.reward), [straight_road_scene()], samples_per_scene=1,
                                      run="r", actor_id="a", policy_version=0, seed=0, cfg=cfg)
 
