@@ -6,11 +6,8 @@ import sys
 
 from magnified.config import add_config_args, config_from_args, describe
 from magnified.errors import add_debug_flag, run_command
-from learner.sft import main as sft_main
-from magnified.io.checkpoint import latest_checkpoint
-from magnified.io.run_dir import claim_run_dir
-import learner.rlft
-from learner.distributed import check_world_size, is_rank_zero, resuming
+from magnified.io.run_dir import claim_run_dir, latest_checkpoint
+from learner.ranks import check_world_size, is_rank_zero, resuming
 
 SFT_RUN = "runs/sft"
 NO_SFT_CHECKPOINT = f"""no SFT checkpoint under {SFT_RUN}/checkpoints, and RLFT starts from one. Make one first:
@@ -60,10 +57,15 @@ def main(argv: list[str] | None = None) -> int:
             print(NO_SFT_CHECKPOINT, file=sys.stderr)
             return 2
         args.init = str(newest)
-    # One learner per run directory; under torchrun only rank 0 writes the run, and a restart resumes.
+    # One learner per run directory; under torchrun only rank 0 writes the run, and a restart resumes. The
+    # claim comes before torch loads, so a second learner on a live run is refused at once.
     lock = claim_run_dir(args.out, resuming(args.resume, args.out), args.overwrite) if is_rank_zero() else None
     try:
-        return sft_main(args, cfg) if args.stage == "sft" else learner.rlft.main(args, cfg)
+        if args.stage == "sft":
+            from learner.sft import main as sft_main  # heavy: torch, after the claim
+            return sft_main(args, cfg)
+        from learner.rlft import main as rlft_main  # heavy: torch, after the claim
+        return rlft_main(args, cfg)
     finally:
         if lock is not None:
             lock.release()

@@ -167,6 +167,9 @@ def test_a_second_learner_on_a_live_run_fails_at_once_and_changes_nothing(run, t
         line = one_error_line(learner("--init", str(ckpt), "--out", str(out), *transport_args(free_port())))
         took = time.monotonic() - t0
         assert f"pid {first.pid}" in line and "in use by another learner" in line
+        light = subprocess.run([PY, "-c", "import sys, learner.__main__; print('torch' in sys.modules)"], env=env(),
+                               cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert light.stdout.strip() == "False", "the claim must come before torch loads (a second learner fails at once)"
         assert digest(out) == before
         assert first.poll() is None, "the first learner must keep running"
         print(f"second learner refused in {took:.1f} s (the interpreter's start included)")

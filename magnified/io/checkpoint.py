@@ -8,7 +8,6 @@ import os
 import random
 import re
 import shutil
-import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -18,12 +17,11 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from magnified.config import to_toml
+from magnified.io.run_dir import MANIFEST, checkpoint_dir, latest_checkpoint  # noqa: F401  (the run layout, re-exported)
 from magnified.errors import MagnifiedError
 
-STEP_DIR = re.compile(r"^step_(\d{7,})$")
 OPTIMIZER_META = "magnified_optimizer"
 TRAIN_WEIGHTS = "train_weights.safetensors"  # raw weights behind a weight-averaged model.safetensors
-MANIFEST = "manifest.json"  # {"sha256": {file name: hex digest}}, written last: a checkpoint without one is unfinished
 
 
 class CheckpointError(MagnifiedError, RuntimeError):
@@ -50,26 +48,6 @@ def _write_failed(final: Path, e: BaseException) -> CheckpointError:
         return CheckpointError(f"cannot write checkpoint {final}: {e}")
     return CheckpointError(f"cannot write checkpoint {final}: {reason}; the checkpoints already there are "
                            f"untouched ({type(e).__name__}: {e})")
-
-
-def checkpoint_dir(run_dir: str | Path, step: int) -> Path:
-    """RUN/checkpoints/step_NNNNNNN."""
-    return Path(run_dir) / "checkpoints" / f"step_{int(step):07d}"
-
-
-def latest_checkpoint(run_dir: str | Path) -> Path | None:
-    """The finished checkpoint (one with a manifest) with the highest step under RUN/checkpoints, or None.
-    Temp dirs are ignored; a newer step directory without a manifest is skipped with a warning on stderr."""
-    root = Path(run_dir) / "checkpoints"
-    if not root.is_dir():
-        return None
-    steps = sorted(((int(m.group(1)), p) for p in root.iterdir() if (m := STEP_DIR.match(p.name)) and p.is_dir()),
-                   reverse=True)
-    for _, p in steps:
-        if (p / MANIFEST).is_file():
-            return p
-        print(f"warning: skipping {p}: unfinished checkpoint (no {MANIFEST})", file=sys.stderr)
-    return None
 
 
 # ----------------------------------------------------------------------------- checksums

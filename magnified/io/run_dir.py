@@ -1,19 +1,49 @@
-"""A learner's claim on its run directory: an exclusive OS lock, taken before anything is written, and the
-rules for starting over (`--overwrite` moves the old run aside) or going on (`--resume` needs a checkpoint)."""
+"""A run directory: its layout (RUN/checkpoints/step_NNNNNNN; the newest finished one) and a learner's claim on
+it, an exclusive OS lock taken before anything is written, with the rules for starting over (`--overwrite` moves
+the old run aside) or going on (`--resume` needs a checkpoint). Light on purpose (no torch): a second learner on a
+live run is refused before the heavy imports."""
 from __future__ import annotations
 
 import fcntl
 import os
+import re
+import sys
 import time
 from pathlib import Path
 
-from magnified.io.checkpoint import CheckpointError, latest_checkpoint
+from magnified.errors import MagnifiedError
 
 LOCK_FILE = ".lock"  # RUN/.lock: holds the pid of the learner that has the run; flock'ed while it lives
+STEP_DIR = re.compile(r"^step_(\d{7,})$")
+MANIFEST = "manifest.json"  # {"sha256": {file name: hex digest}}, written last: a checkpoint without one is unfinished
 
 
-class RunDirBusy(CheckpointError):
+class RunDirError(MagnifiedError, RuntimeError):
+    """A run directory cannot be used as asked; the message names it."""
+
+
+class RunDirBusy(RunDirError):
     """Another live process holds the run directory."""
+
+
+def checkpoint_dir(run_dir: str | Path, step: int) -> Path:
+    """RUN/checkpoints/step_NNNNNNN."""
+    return Path(run_dir) / "checkpoints" / f"step_{int(step):07d}"
+
+
+def latest_checkpoint(run_dir: str | Path) -> Path | None:
+    """The finished checkpoint (one with a manifest) with the highest step under RUN/checkpoints, or None.
+    Temp dirs are ignored; a newer step directory without a manifest is skipped with a warning on stderr."""
+    root = Path(run_dir) / "checkpoints"
+    if not root.is_dir():
+        return None
+    steps = sorted(((int(m.group(1)), p) for p in root.iterdir() if (m := STEP_DIR.match(p.name)) and p.is_dir()),
+                   reverse=True)
+    for _, p in steps:
+        if (p / MANIFEST).is_file():
+            return p
+        print(f"warning: skipping {p}: unfinished checkpoint (no {MANIFEST})", file=sys.stderr)
+    return None
 
 
 class RunLock:
@@ -34,7 +64,7 @@ def lock_run_dir(run_dir: str | Path) -> RunLock:
     written once the lock is held."""
     run = Path(run_dir)
     if run.exists() and not run.is_dir():
-        raise CheckpointError(f"run directory {run} is a file, not a directory")
+        raise RunDirError(f"run directory {run} is a file, not a directory")
     run.mkdir(parents=True, exist_ok=True)
     fd = os.open(run / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
     try:
@@ -72,11 +102,11 @@ def claim_run_dir(run_dir: str | Path, resume: bool, overwrite: bool) -> RunLock
     run = lock.run_dir
     try:
         if resume and overwrite:
-            raise CheckpointError("--resume and --overwrite contradict each other: pick one")
+            raise RunDirError("--resume and --overwrite contradict each other: pick one")
         if resume and latest_checkpoint(run) is None:
-            raise CheckpointError(f"--resume: no checkpoint under {run / 'checkpoints'}; run without --resume to start")
+            raise RunDirError(f"--resume: no checkpoint under {run / 'checkpoints'}; run without --resume to start")
         if not resume and latest_checkpoint(run) is not None and not overwrite:
-            raise CheckpointError(f"{run} already holds a run with checkpoints: add --resume to go on with it, "
+            raise RunDirError(f"{run} already holds a run with checkpoints: add --resume to go on with it, "
                                   f"or --overwrite to move it aside and start over")
         if overwrite and any(e.name != LOCK_FILE for e in run.iterdir()):
             moved = move_aside(run)
