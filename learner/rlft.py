@@ -272,13 +272,14 @@ def main(args, cli_cfg: Config) -> int:
             log.info("run %r: serial learner (actor in this process), init %s", worker.run, worker.init)
             endpoint = stack.enter_context(SerialEndpoint(worker, SceneDataset(args.scenes or worker.cfg.data.train_glob)))
         else:
-            log.info("run %r: learner listening on %s, init %s", worker.run, ", ".join(cli_cfg.transport.listen),
-                     worker.init)
             session = stack.enter_context(open_session(worker.cfg.transport, "learner"))
             endpoint = stack.enter_context(
                 LearnerEndpoint(session, worker.run, limits=limits, queue_size=worker.cfg.rl.queue_size))
         archive = stack.enter_context(ArchiveWriter(out, to_dict(worker.cfg)))
         writer = stack.enter_context(SummaryWriter(str(out / "tb")))
+        if not getattr(args, "serial", False):  # logged once every file of the run is open: tests wait for it
+            log.info("run %r: learner listening on %s, init %s", worker.run, ", ".join(cli_cfg.transport.listen),
+                     worker.init)
         try:
             worker.train(endpoint, archive, writer)
         finally:
