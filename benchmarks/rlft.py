@@ -250,24 +250,41 @@ def time_split(config: str, ckpt: Path, scenes: str, steps: int) -> dict:
             "step_s": statistics.mean(totals), **mean}
 
 
-def actor_rates(config: str, ckpt: Path, scenes: str, num_scenes: int, trials: int) -> dict:
-    """Rollouts/s one actor makes in-process from `num_scenes` scenes, open loop (one plan per sample) against
-    closed loop (a plan per sample and re-plan, and the simulation), alternating order; medians."""
+def actor_rates(config: str, ckpt: Path, scenes: str, num_scenes: int, trials: int, variants: str,
+                overrides: list[str]) -> dict:
+    """Rollouts/s one actor makes in-process from `num_scenes` scenes, in alternating order; medians.
+
+    variants "modes": open loop (one plan per sample) against closed loop (a plan per sample and re-plan, and
+    the simulation). "groups": actor.samples_per_scene plans per scene from one encoding of it, against the
+    same plans from that many copies of the scene (each rasterised and encoded)."""
     loaded = load_checkpoint(ckpt)
-    cfg = rlft_config(loaded.cfg, load_config(config))
+    cfg = rlft_config(loaded.cfg, load_config(config, overrides))
     planner, reward = ModelPlanner(loaded.policy, loaded.tokenizer, cfg), Reward(cfg.reward)
     dataset = SceneDataset(scenes)
     picks = [dataset[i % len(dataset)] for i in range(num_scenes)]
-    rates: dict[str, list[float]] = {"open_loop": [], "closed_loop": []}
-    collect(planner, reward, picks[:1], cfg, run="bench", actor_id="bench-0", policy_version=0, seed=0)  # warm-up
+    k = cfg.actor.samples_per_scene
+    ids = dict(run="bench", actor_id="bench-0", policy_version=0)
+
+    def mode(name):
+        c = dataclasses.replace(cfg, actor=dataclasses.replace(cfg.actor, mode=name))
+        return lambda trial: collect(planner, reward, picks, c, **ids, seed=trial,
+                                     generator=torch.Generator().manual_seed(trial))
+
+    def group(shared):
+        return lambda trial: collect_rollouts(
+            planner, reward, picks if shared else [s for s in picks for _ in range(k)], samples_per_scene=k if shared
+            else 1, **ids, seed=trial, generator=torch.Generator().manual_seed(trial))
+
+    runs = ({"open_loop": mode("open_loop"), "closed_loop": mode("closed_loop")} if variants == "modes"
+            else {"copies": group(False), "shared": group(True)})
+    rates: dict[str, list[float]] = {name: [] for name in runs}
+    next(iter(runs.values()))(0)  # warm-up
     for trial in range(trials):
-        for mode in (("open_loop", "closed_loop") if trial % 2 == 0 else ("closed_loop", "open_loop")):
-            c = dataclasses.replace(cfg, actor=dataclasses.replace(cfg.actor, mode=mode))
+        for name in (list(runs) if trial % 2 == 0 else list(runs)[::-1]):
             t = time.perf_counter()
-            made = collect(planner, reward, picks, c, run="bench", actor_id="bench-0", policy_version=0, seed=trial,
-                           generator=torch.Generator().manual_seed(trial))
-            rates[mode].append(len(made) / (time.perf_counter() - t))
-    return {mode: statistics.median(r) for mode, r in rates.items()} | {"trials": rates}
+            made = runs[name](trial)
+            rates[name].append(len(made) / (time.perf_counter() - t))
+    return {name: statistics.median(r) for name, r in rates.items()} | {"trials": rates, "k": k}
 
 
 def main() -> None:
@@ -284,7 +301,12 @@ def main() -> None:
     p.add_argument("--learner-steps", type=int, default=3, help="learner steps per setting and trial (fixed batch)")
     p.add_argument("--learner-trials", type=int, default=4, help="trials per setting, in alternating order; median")
     p.add_argument("--actor-modes", action="store_true", help="only one actor's rollouts/s, closed loop against open loop")
-    p.add_argument("--actor-scenes", type=int, default=8, help="scenes per actor batch for --actor-modes")
+    p.add_argument("--actor-groups", action="store_true",
+                   help="only one actor's rollouts/s, K = actor.samples_per_scene plans from one encoding per scene "
+                        "against K copies of each scene")
+    p.add_argument("--actor-scenes", type=int, default=8, help="scenes per actor batch for --actor-modes/--actor-groups")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override for --actor-modes/--actor-groups, e.g. actor.samples_per_scene=4 (repeatable)")
     args = p.parse_args()
     torch.set_num_threads(1)  # as OMP_NUM_THREADS=1 in the learner process
     config = str(Path(args.config).resolve())
@@ -303,8 +325,17 @@ def main() -> None:
             sys.exit(f"no scenes: pass --scenes, or make {DEFAULT_SCENES} with `python -m sim.make_scenes`")
         print(f"checkpoint {ckpt}; scenes {scenes}; config {args.config}; {os.cpu_count()} CPUs", flush=True)
 
+        if args.actor_groups:
+            a = actor_rates(config, ckpt, scenes, args.actor_scenes, args.learner_trials, "groups", args.set)
+            print(f"one actor, {args.actor_scenes} scenes x {a['k']} plans a batch ({args.learner_trials} trials, "
+                  f"median; load {os.getloadavg()[0]:.1f}): {a['k']} copies of each scene {a['copies']:.2f} "
+                  f"rollouts/s, one encoding per scene {a['shared']:.2f} rollouts/s (trials {a['trials']})")
+            print(json.dumps({"name": "actor_rollouts_per_s_shared_prefix", "value": round(a["shared"], 3),
+                              "unit": "rollouts/s", "baseline": f"{a['k']} copies of each scene, same run",
+                              "baseline_value": round(a["copies"], 3), "ratio": round(a["shared"] / a["copies"], 3)}))
+            return
         if args.actor_modes:
-            a = actor_rates(config, ckpt, scenes, args.actor_scenes, args.learner_trials)
+            a = actor_rates(config, ckpt, scenes, args.actor_scenes, args.learner_trials, "modes", args.set)
             print(f"one actor, {args.actor_scenes} scenes a batch ({args.learner_trials} trials, median; load "
                   f"{os.getloadavg()[0]:.1f}): open loop {a['open_loop']:.2f} rollouts/s, closed loop "
                   f"{a['closed_loop']:.2f} rollouts/s (trials {a['trials']})")

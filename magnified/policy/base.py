@@ -116,9 +116,13 @@ class Policy(nn.Module, abc.ABC):
     def sample(self, images: torch.Tensor, prompt_ids: torch.Tensor, prompt_mask: torch.Tensor,
                max_new_tokens: int, temperature: float = 1.0, greedy: bool = False,
                generator: torch.Generator | None = None, use_cache: bool = True,
-               median: bool = False) -> SampleOutput:
+               median: bool = False, samples: int = 1) -> SampleOutput:
         """Batched decoding until every row has written EOS or max_new_tokens are reached; `median`
-        (with greedy) asks for median decoding of numbers where the backend supports it."""
+        (with greedy) asks for median decoding of numbers where the backend supports it.
+
+        `samples` = K: each input row b gives K output rows, b * K .. b * K + K - 1, decoded from one
+        encoding of its prefix (image and prompt): the encoder output and the prefix's keys/values are
+        expanded, not recomputed."""
 
     @abc.abstractmethod
     def forward(self, images: torch.Tensor, prompt_ids: torch.Tensor, prompt_mask: torch.Tensor,
@@ -205,6 +209,12 @@ def median_token(logp: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
     at_median = valued & (key == median)
     token = torch.where(at_median, logp, torch.full_like(logp, float("-inf"))).argmax(-1)
     return torch.where(mass >= 0.5, token, logp.argmax(-1))
+
+
+def check_samples(samples: int) -> int:
+    if samples < 1:
+        raise ValueError(f"samples must be >= 1, got {samples}")
+    return samples
 
 
 def finish_sample(tokens: list[torch.Tensor], logprobs: list[torch.Tensor], eos_id: int,

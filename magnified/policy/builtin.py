@@ -10,8 +10,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from magnified.inputs.grammar import PlanGrammar
-from magnified.policy.base import (ForwardOutput, Policy, SampleOutput, SharedPass, distinct_rows, finish_sample,
-                                   median_token, pick_token)
+from magnified.policy.base import (ForwardOutput, Policy, SampleOutput, SharedPass, check_samples, distinct_rows,
+                                   finish_sample, median_token, pick_token)
 
 
 @dataclass(frozen=True)
@@ -334,22 +334,28 @@ class BuiltinPolicy(Policy):
     def sample(self, images: torch.Tensor, prompt_ids: torch.Tensor, prompt_mask: torch.Tensor,
                max_new_tokens: int, temperature: float = 1.0, greedy: bool = False,
                generator: torch.Generator | None = None, use_cache: bool = True,
-               median: bool = False) -> SampleOutput:
+               median: bool = False, samples: int = 1) -> SampleOutput:
         """Decode plans: sampled at `temperature`, or greedy; with `median` (greedy, with the grammar),
-        each number is picked by the weighted median of its values instead of its mode (median_token)."""
+        each number is picked by the weighted median of its values instead of its mode (median_token).
+        `samples` plans per input row, from one encoding of it (Policy.sample)."""
         s = self.shape
         median = median and greedy and self.grammar is not None
         if not 1 <= max_new_tokens <= s.max_output_tokens:
             raise ValueError(f"max_new_tokens must be in [1, {s.max_output_tokens}], got {max_new_tokens}")
-        memory = self.encode(images, prompt_ids, prompt_mask)  # once per batch
-        B = images.shape[0]
+        K = check_samples(samples)
+        memory = self.encode(images, prompt_ids, prompt_mask)  # once per distinct input
+        cross_kv = self._cross_kv(memory) if use_cache else None  # (U, nh, S, hs) x2 per layer
+        if K > 1:  # spread over the K plans of each input: row b * K + j reads input b
+            cross_kv = None if cross_kv is None else [(k.repeat_interleave(K, 0), v.repeat_interleave(K, 0))
+                                                      for k, v in cross_kv]  # (B, nh, S, hs) x2
+            memory = EncoderMemory(states=memory.states.repeat_interleave(K, 0), mask=memory.mask.repeat_interleave(K, 0))
+        B = images.shape[0] * K
         dec_in = torch.full((B, 1), s.bos_id, dtype=torch.long, device=images.device)  # (B, 1)
         done = torch.zeros(B, dtype=torch.bool, device=images.device)  # (B,)
         tokens: list[torch.Tensor] = []
         logprobs: list[torch.Tensor] = []
         state = self.grammar.initial(B, images.device) if self.grammar is not None else None
         if use_cache:
-            cross_kv = self._cross_kv(memory)
             hs = s.d_model // s.n_heads
             caches = [KVCache(B, s.n_heads, max_new_tokens, hs, memory.states) for _ in self.decoder]
         for t in range(max_new_tokens):

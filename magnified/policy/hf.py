@@ -9,7 +9,7 @@ import argparse
 import inspect
 import json
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +19,8 @@ from torch import nn
 
 from magnified.config import ConfigError, add_config_args, config_from_args
 from magnified.inputs.tokenizer import TokenizerError, build_tokenizer
-from magnified.policy.base import ForwardOutput, Policy, SampleOutput, finish_sample, pick_token
+from magnified.policy.base import (ForwardOutput, Policy, SampleOutput, check_samples, finish_sample,
+                                   pick_token)
 
 HF_CONFIG_FILE = "hf_config.json"  # the transformers model config, saved beside model.safetensors
 HF_POLICY_FILE = "hf_policy.json"  # image size/normalisation and the image placeholder id
@@ -209,14 +210,21 @@ class HFPolicy(Policy):
     def sample(self, images: torch.Tensor, prompt_ids: torch.Tensor, prompt_mask: torch.Tensor,
                max_new_tokens: int, temperature: float = 1.0, greedy: bool = False,
                generator: torch.Generator | None = None, use_cache: bool = True,
-               median: bool = False) -> SampleOutput:
+               median: bool = False, samples: int = 1) -> SampleOutput:
+        K = check_samples(samples)
         pre = self.encode(images, prompt_ids, prompt_mask)
-        B = prompt_ids.shape[0]
         ids, attn, types = pre.input_ids, pre.attention_mask, pre.token_type_ids
+        out = self._call(ids, attn, pre.position_ids, types, pre.pixel_values,
+                         cache=None if use_cache else False, logits_to_keep=1)  # prefill: vision + prefix, once
+        if K > 1:  # row b * K + j continues input b: the prefill's logits and KV cache are expanded
+            ids, attn, types = (t.repeat_interleave(K, 0) for t in (ids, attn, types))
+            pre = replace(pre, input_ids=ids, pixel_values=pre.pixel_values.repeat_interleave(K, 0))
+            out.logits = out.logits.repeat_interleave(K, 0)
+            if use_cache:
+                self._cache_of(out).batch_repeat_interleave(K)
+        B = ids.shape[0]
         done = torch.zeros(B, dtype=torch.bool, device=ids.device)  # (B,)
         tokens, logprobs = [], []
-        out = self._call(ids, attn, pre.position_ids, types, pre.pixel_values,
-                         cache=None if use_cache else False, logits_to_keep=1)  # prefill: vision + prefix
         for t in range(max_new_tokens):
             token, logprob = pick_token(out.logits[:, -1, :self.vocab_size], temperature, greedy, generator)
             token = token.masked_fill(done, self.pad_id)  # (B,)

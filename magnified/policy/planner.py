@@ -47,7 +47,9 @@ class ModelPlanner:
 
     @torch.no_grad()
     def plan(self, scenes: list[Scene], greedy: bool | None = None, temperature: float | None = None,
-             generator: torch.Generator | None = None) -> list[PlanResult]:
+             generator: torch.Generator | None = None, samples: int = 1) -> list[PlanResult]:
+        """`samples` = K plans per scene: result i * K + j is plan j of scene i; each scene is rasterised
+        and encoded once, and its K plans share the raster and prompt arrays."""
         cfg = self.cfg
         greedy = cfg.eval.greedy if greedy is None else greedy
         temperature = cfg.rl.temperature if temperature is None else temperature
@@ -59,14 +61,15 @@ class ModelPlanner:
             torch.from_numpy(batch["prompt_ids"]).to(dev),
             torch.from_numpy(batch["prompt_mask"]).to(dev),
             max_new_tokens=cfg.model.max_output_tokens, temperature=temperature, greedy=greedy,
-            generator=generator, median=greedy and cfg.eval.median,
+            generator=generator, median=greedy and cfg.eval.median, samples=samples,
         )
         tokens, logprobs, mask = (out.tokens.cpu().numpy(), out.logprobs.float().cpu().numpy(),
                                   out.mask.cpu().numpy())
         n = cfg.trajectory.num_waypoints
         max_step = cfg.trajectory.max_speed_mps / cfg.trajectory.output_hz
         results = []
-        for i, ex in enumerate(examples):
+        for i in range(len(examples) * samples):
+            ex = examples[i // samples]
             length = int(mask[i].sum())
             ids = tokens[i, :length]
             text_ids = [int(t) for t in ids if t != self.tokenizer.eos_id]

@@ -92,9 +92,10 @@ def collect_rollouts(planner, reward: Reward, scenes: list[Scene], *, samples_pe
     Scenes may be in any frame; each is moved to its SDC's ego frame at t0 first. The plans of one scene
     share the group id "<actor_id>:<batch_index>:<scene's position>" (the caller counts its batches).
     """
-    egos = [with_route(s).in_ego_frame() for s in scenes]
-    egos = [s for s in egos for _ in range(samples_per_scene)]
-    plans = planner.plan(egos, greedy=False, temperature=planner.cfg.rl.temperature, generator=generator)
+    scenes = [with_route(s).in_ego_frame() for s in scenes]
+    plans = planner.plan(scenes, greedy=False, temperature=planner.cfg.rl.temperature, generator=generator,
+                         samples=samples_per_scene)  # each scene encoded once for its group
+    egos = [s for s in scenes for _ in range(samples_per_scene)]
     return [to_rollout(s, p, score_plan(s, p, planner.cfg, reward), run=run, actor_id=actor_id,
                        policy_version=policy_version, seed=seed,
                        group_id=f"{actor_id}:{batch_index}:{i // samples_per_scene}")

@@ -166,6 +166,27 @@ def test_encoder_runs_once_per_sample(setup):
     assert len(calls) == 1
 
 
+@pytest.mark.parametrize("use_cache", [True, False])
+def test_k_plans_from_one_encoding_equal_k_copies_of_the_input(setup, use_cache):
+    """samples = K decodes row b * K + j from input b's one encoding, drawing as K copies of the input would."""
+    cfg, tok, policy = setup
+    inputs, K = batch(cfg, tok), 4
+    calls = []
+    hook = policy.encoder[0].register_forward_hook(lambda mod, args, out: calls.append(args[0].shape[0]))
+    try:
+        shared = policy.sample(*inputs, 40, generator=torch.Generator().manual_seed(3), samples=K, use_cache=use_cache)
+    finally:
+        hook.remove()
+    assert calls == [3], "the encoder runs once, on the 3 distinct inputs"
+    copies = policy.sample(*(t.repeat_interleave(K, 0) for t in inputs), 40, generator=torch.Generator().manual_seed(3),
+                           use_cache=use_cache)
+    assert shared.tokens.shape[0] == 3 * K and torch.equal(shared.tokens, copies.tokens)
+    torch.testing.assert_close(shared.logprobs, copies.logprobs, atol=1e-5, rtol=0)
+    assert len({tuple(r) for r in shared.tokens[:K].tolist()}) > 1, "the K plans of one input differ"
+    with pytest.raises(ValueError, match="samples must be >= 1"):
+        policy.sample(*inputs, 40, samples=0)
+
+
 def test_sft_loss_ignores_padding():
     torch.manual_seed(0)
     logits = torch.randn(2, 4, 7)

@@ -61,6 +61,19 @@ def test_logprobs_match_teacher_forced_and_cache(setup):
     assert torch.equal(a.tokens, b.tokens)
 
 
+@pytest.mark.parametrize("use_cache", [True, False])
+def test_k_plans_from_one_prefill_equal_k_copies_of_the_input(setup, use_cache):
+    """samples = K prefills each prefix once and expands its KV cache: the draws match K copies of the input."""
+    cfg, tok, policy, inputs = setup
+    K = 3
+    shared = policy.sample(*inputs, max_new_tokens=12, generator=torch.Generator().manual_seed(2), samples=K,
+                           use_cache=use_cache)
+    copies = policy.sample(*(t.repeat_interleave(K, 0) for t in inputs), max_new_tokens=12,
+                           generator=torch.Generator().manual_seed(2), use_cache=use_cache)
+    assert shared.tokens.shape[0] == 3 * K and torch.equal(shared.tokens, copies.tokens)
+    torch.testing.assert_close(shared.logprobs, copies.logprobs, atol=1e-4, rtol=0)
+
+
 def test_prompt_padding_does_not_leak(setup):
     cfg, tok, policy, (images, prompt_ids, prompt_mask) = setup
     target = torch.randint(4, tok.vocab_size, (3, 6))

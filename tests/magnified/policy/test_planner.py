@@ -25,8 +25,9 @@ class ScriptedPolicy:
     def __init__(self, tokenizer, text: str):
         self.ids = list(tokenizer.encode(text).ids) + [tokenizer.eos_id]
 
-    def sample(self, images, prompt_ids, prompt_mask, *, max_new_tokens, temperature, greedy, generator=None, median=False):
-        b, n = images.shape[0], len(self.ids)
+    def sample(self, images, prompt_ids, prompt_mask, *, max_new_tokens, temperature, greedy, generator=None, median=False,
+               samples=1):
+        b, n = images.shape[0] * samples, len(self.ids)
         return SimpleNamespace(tokens=torch.tensor([self.ids] * b), logprobs=torch.full((b, n), -0.5),
                                mask=torch.ones(b, n, dtype=torch.bool))
 
@@ -63,3 +64,12 @@ def test_an_impossible_jump_ends_the_plan_as_implausible_and_is_penalised(setup)
     scored = score_plan(scene, r, cfg, Reward(cfg.reward))
     assert scored.terms["parse_failure"] == pytest.approx(-cfg.reward.parse_failure_penalty * 10)
     assert scored.token_rewards[r.alignment.failure_token] <= -10 * cfg.reward.parse_failure_penalty + 1e-9
+
+
+def test_k_plans_per_scene_come_in_scene_order_and_share_its_inputs(setup):
+    cfg, tok, scene = setup
+    other = straight_road_scene(ego_speed=4.0).in_ego_frame()
+    out = ModelPlanner(ScriptedPolicy(tok, "1.0, 0.0 and 2.0, 0.0"), tok, cfg).plan([scene, other], samples=3)
+    assert len(out) == 6
+    assert all(r.raster is out[0].raster for r in out[:3]) and all(r.raster is out[3].raster for r in out[3:])
+    assert out[0].raster is not out[3].raster
