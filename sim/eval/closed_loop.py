@@ -81,16 +81,17 @@ def plan_to_world(result: PlanResult, scene: Scene, settings: EvalSettings) -> t
     return scene.ego_frame().to_world(out), np.arange(h) < m
 
 
-def call_planner(planner: Planner, scenes: list[Scene], seed: int, timing: Timing) -> list[PlanResult]:
-    """planner.plan with a seeded torch generator (sampling planners use it), timed."""
+def call_planner(planner: Planner, scenes: list[Scene], seed: int, timing: Timing, samples: int = 1) -> list[PlanResult]:
+    """planner.plan with a seeded torch generator (sampling planners use it), timed; `samples` = K > 1 (a
+    ModelPlanner's) gives K plans per scene, plan j of scene i at i * K + j."""
     generator = torch.Generator().manual_seed(int(seed) % (2**63))
     t = time.perf_counter()
-    out = planner.plan(scenes, generator=generator)
+    out = planner.plan(scenes, generator=generator, **({"samples": samples} if samples > 1 else {}))
     timing.policy_s += time.perf_counter() - t
     timing.policy_calls += 1
-    timing.planned_scenes += len(scenes)
-    if len(out) != len(scenes):
-        raise RuntimeError(f"planner returned {len(out)} plans for {len(scenes)} scenes")
+    timing.planned_scenes += len(scenes) * samples
+    if len(out) != len(scenes) * samples:
+        raise RuntimeError(f"planner returned {len(out)} plans for {len(scenes)} scenes x {samples}")
     return out
 
 

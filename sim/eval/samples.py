@@ -31,12 +31,12 @@ def sample_means(scenes: list[Scene], sampler: Planner, k: int, settings: EvalSe
                  timing: Timing) -> list[dict]:
     """Per scene {"k": K, key: mean over the K sampled plans} for SAMPLE_KEYS (a key's mean over its valid plans)."""
     seen = LogReplayWorld(scenes, settings).observe(False, 0)  # what the t0 plan sees: the logged past
-    results = call_planner(sampler, seen * k, seed, timing)  # (K * B) plans in one call: sample j of scene i at j*B + i
+    results = call_planner(sampler, seen, seed, timing, samples=k)  # B * K plans, one encoding per scene
     out = []
     for i, scene in enumerate(scenes):
         sums, counts = dict.fromkeys(SAMPLE_KEYS, 0.0), dict.fromkeys(SAMPLE_KEYS, 0)
         for j in range(k):
-            r = results[j * len(scenes) + i]
+            r = results[i * k + j]
             plan, ok = plan_to_world(r, seen[i], settings)
             rec = scene_metrics(scene, plan, ok, parse_failed=not r.parse_ok, hz=settings.sim_hz)
             for key in SAMPLE_KEYS:
