@@ -15,6 +15,7 @@ from magnified.config import Config
 from magnified.errors import USER_ERRORS, error_line
 from magnified.policy.planner import ModelPlanner
 from magnified.rl.rewards import Reward
+from magnified.rl.selection import SceneSelector
 from magnified.transport.endpoints import ActorEndpoint
 from magnified.io.weights_integrity import WeightsRefused
 from magnified.transport.session import LearnerNotFound, open_session, resolve_run
@@ -42,7 +43,7 @@ class Actor:
         self.rng = np.random.default_rng(self.seed)
         self.generator = torch.Generator().manual_seed(self.seed)
         self.shard = scene_shard(len(dataset), index, count)
-        self.version, self.planner, self.reward = -1, None, None
+        self.version, self.planner, self.reward, self.selector = -1, None, None, None
         self.batches = 0  # batches sampled: with the actor id, what makes each scene's group id unique
         self.sent, self.started = 0, time.monotonic()
 
@@ -55,6 +56,7 @@ class Actor:
             # Model inputs, sampling temperature and the reward follow the learner's config.
             self.planner = ModelPlanner(policy, tokenizer, wcfg)
             self.reward = Reward(wcfg.reward)
+            self.selector = SceneSelector(self.shard, wcfg.rl, self.rng)  # the learner's rl.scene_selection
         else:
             state = unpack_weights(blob).state
             load_state_tensors(self.planner.policy, state)
@@ -62,10 +64,11 @@ class Actor:
 
     def iteration(self) -> int:
         """Sample a batch of scenes, plan, score, publish; returns rollouts sent."""
-        picks = self.rng.choice(self.shard, size=self.cfg.actor.scenes_per_batch)
+        picks = self.selector.draw(self.cfg.actor.scenes_per_batch, self.version)
         rollouts = collect(self.planner, self.reward, [self.dataset[int(i)] for i in picks], self.cfg, run=self.run,
                            actor_id=self.actor_id, policy_version=self.version, seed=self.seed,
                            generator=self.generator, batch_index=self.batches)
+        self.selector.observe(picks, rollouts, self.version)
         self.batches += 1
         self.endpoint.send_rollouts(rollouts)
         self.sent += len(rollouts)
@@ -129,8 +132,8 @@ class Actor:
             if now - last_print > 5.0:
                 rate = self.sent / max(now - self.started, 1e-9)
                 lag = (announced - self.version) if announced is not None else 0
-                log.info("%s: %d rollouts (%.1f/s), policy version %d, lag %d", self.actor_id, self.sent, rate,
-                         self.version, lag)
+                log.info("%s: %d rollouts (%.1f/s), policy version %d, lag %d; %s", self.actor_id, self.sent, rate,
+                         self.version, lag, self.selector.summary())
                 last_print = now
 
 

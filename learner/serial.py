@@ -16,6 +16,7 @@ import torch
 
 from magnified.policy.planner import ModelPlanner
 from magnified.rl.rewards import Reward
+from magnified.rl.selection import SceneSelector
 from magnified.io.rollout import RolloutData
 from sim.rollouts import collect, rollouts_per_scene
 from magnified.transport.endpoints import IntakeStats
@@ -32,6 +33,7 @@ class SerialEndpoint:
         self.cfg = worker.cfg
         self.planner = ModelPlanner(worker.learner.policy, worker.tokenizer, worker.cfg)
         self.reward = Reward(worker.cfg.reward)
+        self.selector = SceneSelector(np.arange(len(dataset)), worker.cfg.rl, np.random.default_rng(worker.cfg.actor.seed))
         self.version = -1
         self.made = 0
 
@@ -46,7 +48,7 @@ class SerialEndpoint:
         step = self.worker.step
         seed = self.cfg.actor.seed
         rng = np.random.default_rng([seed, step])
-        picks = rng.choice(len(self.dataset), size=math.ceil(n / per_scene))
+        picks = self.selector.draw(math.ceil(n / per_scene), self.version, rng)
         generator = torch.Generator(device=self.planner.policy.device).manual_seed(int(rng.integers(2 ** 62)))
         policy = self.planner.policy
         was_training = policy.training
@@ -57,6 +59,7 @@ class SerialEndpoint:
                                generator=generator, batch_index=self.made)
         finally:
             policy.train(was_training)
+        self.selector.observe(picks, rollouts, self.version)
         self.made += len(rollouts)
         return rollouts[:n]
 

@@ -151,6 +151,13 @@ class RLConfig(Section):
     freeze: str = _f("none", "train only the decoder and the value head: none | vision (the ViT is fixed) | encoder "
                              "(the ViT, the prompt encoder and the token table); the reference shares that pass",
                      choices=("none", "vision", "encoder"))
+    scene_selection: str = _f("uniform", "scenes the actors sample: uniform | informative (mostly scenes whose "
+                                         "sampled plans differ in cost, screened as they are sampled; "
+                                         "magnified.rl.selection)", choices=("uniform", "informative"))
+    uniform_fraction: float = _f(0.25, "scene_selection = informative: share of each batch's scenes still drawn "
+                                       "uniformly (they screen new scenes)", ge=0, le=1)
+    rescreen_every: int = _f(10, "scene_selection = informative: policy versions after which a pool scene not "
+                                 "drawn again leaves the pool", ge=1)
     value_warmup_steps: int = _f(0, "first learner steps that train the value head only, on the init policy's "
                                     "rollouts", ge=0)
     diagnostics_every: int = _f(10, "steps between gradient diagnostics (the halves' policy-gradient cosine; one "
