@@ -207,6 +207,9 @@ class ActorConfig(Section):
     agents: str = _f("log", "closed loop: other agents follow the log | idm", choices=("log", "idm"))
     replan_every: int = _f(10, "closed loop: re-planning period [steps at 10 Hz], a multiple of the steps per waypoint",
                            ge=1)
+    branching: bool = _f(False, "closed loop on log scenes: fork samples_per_scene plans from the same state at every "
+                                "re-plan point of one drive, each continued with the median plan to the horizon "
+                                "(a group baseline per re-plan point; sim.branching)")
 
 
 @dataclass(frozen=True)

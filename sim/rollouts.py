@@ -8,7 +8,7 @@ For the plan made at re-plan r (step t_r), executed for n_r steps until the next
 - the rest of the drive's cost comes back as the return to go G_r = sum_{j > r} gamma_replan^(j - r) C_j,
   where C_j is segment j's summed reward, added on the token of the plan's last executed waypoint.
 The plans made at t0 for the samples of one scene start from the same state, so they share a group id (the
-group baseline); later re-plans are groups of one.
+group baseline); later re-plans are groups of one, unless actor.branching forks a group at each of them.
 """
 from __future__ import annotations
 
@@ -20,12 +20,13 @@ from magnified.config import Config, ConfigError
 from magnified.io.rollout import RolloutData
 from magnified.metrics.planning import PlanCosts
 from magnified.policy.base import PlanResult
+from magnified.policy.planner import ModelPlanner
 from magnified.rl.rewards import Reward, waypoint_costs
 from magnified.rl.scoring import ScoredPlan, collect_rollouts, steps_per_waypoint, to_rollout
 from magnified.types.route import with_route
 from magnified.types.scene import Scene
 from sim import simulator
-from sim.eval.closed_loop import EvalSettings, LogReplayWorld, Timing, World, replan_loop
+from sim.eval.closed_loop import EvalSettings, LogReplayWorld, Timing, World, call_planner, plan_to_world, replan_loop
 from sim.eval.highway_live import HighwayWorld, record_clean_episodes
 from sim.eval.samples import sampling_planner
 
@@ -44,6 +45,11 @@ def segment_costs(costs: PlanCosts, start: int, num_waypoints: int, s: int) -> P
     """The executed drive's per-step costs (1, H) cut to the `num_waypoints` waypoints from step `start`."""
     sl = slice(start, start + num_waypoints * s)
     return PlanCosts(**{f.name: getattr(costs, f.name)[:, sl] for f in dataclasses.fields(PlanCosts)})
+
+
+def segment_reward(costs: PlanCosts, start: int, executed: int, reward: Reward, s: int) -> float:
+    """The summed waypoint reward of the drive's `executed` steps from step `start` (a segment's C_r)."""
+    return float(reward.waypoint_rewards(waypoint_costs(segment_costs(costs, start, executed // s, s), 0, s)).total.sum())
 
 
 def score_segment(plan: PlanResult, costs: PlanCosts, start: int, executed: int, reward: Reward,
@@ -146,6 +152,60 @@ def drive_and_score(world: World, planner, reward: Reward, settings: EvalSetting
     return out
 
 
+# ----------------------------------------------------------------------------- branching (actor.branching)
+# With actor.branching the simulator's state is forked at every re-plan point r of a drive into K =
+# actor.samples_per_scene branches: their K plans are sampled from one encoding of the observation and share a
+# group id (the group baseline compares them); each branch executes its plan for the segment and is continued
+# to the horizon with the current policy's median plan, as VinePPO estimates a step's value with Monte Carlo
+# continuations; its rollout gets its executed waypoints' costs and the continuation's cost as its return to
+# go. The drive itself follows branch 0. R re-plans give K * R rollouts, as K unbranched drives do, for about
+# (R + 1) / 2 times the planner rows: the continuations are what cost.
+
+
+def median_planner(planner: ModelPlanner) -> ModelPlanner:
+    """The same model, decoding the median plan (eval.greedy and eval.median on)."""
+    cfg = dataclasses.replace(planner.cfg, eval=dataclasses.replace(planner.cfg.eval, greedy=True, median=True))
+    return ModelPlanner(planner.policy, planner.tokenizer, cfg)
+
+
+def collect_branched_rollouts(planner: ModelPlanner, reward: Reward, scenes: list[Scene], *, samples_per_scene: int,
+                              run: str, actor_id: str, policy_version: int, seed: int, batch_index: int = 0,
+                              cfg: Config | None = None, timing: Timing | None = None) -> list[RolloutData]:
+    """Drive each log scene once in closed loop, forking `samples_per_scene` sampled plans at every re-plan point
+    (see the branching section's note); rollouts come re-plan point by re-plan point, scene by scene, branch by branch."""
+    cfg = cfg or planner.cfg
+    settings = closed_loop_settings(cfg, seed)
+    sampler, median = sampling_planner(planner), median_planner(planner)
+    timing = timing or Timing()
+    K, h, k, s = samples_per_scene, settings.horizon_steps, settings.replan_every, steps_per_waypoint(cfg)
+    spine = LogReplayWorld([with_route(sc) for sc in scenes], settings)
+    base_seed = seed * 1_000_003 + batch_index
+    out = []
+    for r, step in enumerate(range(0, h, k)):
+        n = min(k, h - step)
+        obs = spine.observe(False, step)
+        results = call_planner(sampler, obs, base_seed + 7919 * step, timing, samples=K)  # plan j of drive b at b*K + j
+        branches = spine.fork([b for b in range(len(scenes)) for _ in range(K)])
+        branches.execute([plan_to_world(res, obs[i // K], settings)[0] for i, res in enumerate(results)], n)
+        spine = branches.fork(list(range(0, len(results), K)))  # the drive goes on along branch 0
+        replan_loop(branches, median, settings, timing, base_seed + 104_729 * (r + 1), start=step + n)
+        for i, plan in enumerate(results):
+            b = i // K
+            ego_xy, costs = branches.executed(i)  # (H, 2) world frame; (1, H) on the executed states
+            later = [segment_reward(costs, t, min(k, h - t), reward, s) for t in range(step + n, h, k)]
+            g = returns_to_go([0.0, *later], cfg.rl.gamma_replan)[0]
+            scored = with_return_to_go(score_segment(plan, costs, step, n, reward, cfg), plan, g, n // s,
+                                       reward.cfg.level)
+            scene = obs[b]
+            group = f"{actor_id}:{batch_index}:{b}" + (f":r{r}" if r else "")
+            rollout = to_rollout(scene.in_ego_frame(), plan, scored, run=run, actor_id=actor_id,
+                                 policy_version=policy_version, seed=seed, group_id=group)
+            out.append(dataclasses.replace(rollout, mode="closed_loop", episode_id=f"{actor_id}:{batch_index}:{b}",
+                                           replan_index=r,
+                                           executed_xy=scene.ego_frame().to_local(ego_xy[step:step + n])))
+    return out
+
+
 def rollouts_per_scene(cfg: Config) -> int:
     """Rollouts one scene gives: its samples, times the re-plans of a drive in closed loop."""
     replans = -(-simulator.HORIZON_STEPS // cfg.actor.replan_every) if cfg.actor.mode == "closed_loop" else 1
@@ -156,6 +216,13 @@ def collect(planner, reward: Reward, scenes: list[Scene], cfg: Config, *, run: s
             policy_version: int, seed: int, generator=None, batch_index: int = 0) -> list[RolloutData]:
     """The rollouts of cfg.actor.mode for `scenes`, cfg.actor.samples_per_scene samples each: the one entry
     the actor processes and the serial learner share."""
+    if cfg.actor.mode == "closed_loop" and cfg.actor.branching:
+        if cfg.data.source == "highway":
+            raise ConfigError("actor.branching forks the log simulator's state; a live highway-env episode can't be "
+                              "forked (use actor.branching = false with data.source = highway)")
+        return collect_branched_rollouts(planner, reward, scenes, samples_per_scene=cfg.actor.samples_per_scene,
+                                         run=run, actor_id=actor_id, policy_version=policy_version, seed=seed,
+                                         batch_index=batch_index, cfg=dataclasses.replace(planner.cfg, actor=cfg.actor))
     if cfg.actor.mode == "closed_loop" and cfg.data.source == "highway":  # live episodes, not the recordings
         return collect_highway_rollouts(planner, reward, len(scenes), samples_per_scene=cfg.actor.samples_per_scene,
                                         run=run, actor_id=actor_id, policy_version=policy_version, seed=seed,

@@ -133,6 +133,13 @@ class LogReplayWorld:
     def executed(self, i: int) -> tuple[np.ndarray, PlanCosts]:
         return executed_boxes(self.states[i])[0], closed_loop_record(self.states[i], 0.0, self.dt).costs
 
+    def fork(self, rows: list[int]) -> LogReplayWorld:
+        """A world whose drive j continues this world's drive rows[j] from its current state (the simulator's
+        states are values, so forking copies nothing)."""
+        world = object.__new__(LogReplayWorld)
+        world.dt, world.dynamics, world.states = self.dt, self.dynamics, [self.states[i] for i in rows]
+        return world
+
 
 @dataclass
 class ReplanTrace:
@@ -148,13 +155,14 @@ class ReplanTrace:
 
 
 def replan_loop(world: World, planner: Planner, settings: EvalSettings, timing: Timing, seed: int,
-                keep: int = 0, on_plan=None) -> ReplanTrace:
+                keep: int = 0, on_plan=None, start: int = 0) -> ReplanTrace | None:
     """Plan every K steps from what the world shows, execute K steps, until the horizon; one batched
     planner call per re-plan. The t0 plan is also the open-loop plan, so K = horizon is open loop.
-    on_plan(step, scenes, results), if given, sees every re-plan's observations and plans."""
+    on_plan(step, scenes, results), if given, sees every re-plan's observations and plans. `start`: the
+    world's drives are already `start` steps in (None when that is the horizon)."""
     h, k = settings.horizon_steps, settings.replan_every
     trace = None
-    for step_i in range(0, h, k):
+    for step_i in range(start, h, k):
         scenes = world.observe(planner.uses_log, step_i)
         results = call_planner(planner, scenes, seed + 7919 * step_i, timing)
         if on_plan is not None:

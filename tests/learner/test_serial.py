@@ -83,3 +83,18 @@ def test_serial_rlft_with_a_frozen_encoder_and_a_value_warm_up(tiny, tmp_path):
     for name in before:
         same = np.array_equal(before[name], after[name])
         assert same == name.startswith(frozen) or name.startswith("value_head"), name
+
+
+def test_serial_rlft_on_branched_closed_loop_drives_with_informative_scenes(tiny, tmp_path):
+    """actor.branching: every archived rollout is a plan of a group of 2 forked at one re-plan point of a drive;
+    rl.scene_selection = informative runs alongside (the screening needs groups)."""
+    root, init = tiny
+    serial(root, init, tmp_path / "b", 2, "--set", "actor.mode=closed_loop", "--set", "actor.branching=true",
+           "--set", "actor.samples_per_scene=2", "--set", "rl.baseline=group", "--set", "rl.scene_selection=informative")
+    rollouts = list(iter_archive(tmp_path / "b" / "rollouts"))
+    assert len(rollouts) == 2 * 4 and all(r.mode == "closed_loop" for r in rollouts)
+    groups = {}
+    for r in rollouts:
+        groups.setdefault(r.group_id, []).append(r)
+    assert all(len(g) == 2 and len({(r.episode_id, r.replan_index) for r in g}) == 1 for g in groups.values())
+    assert read_state(latest_checkpoint(tmp_path / "b"))["step"] == 2

@@ -2,9 +2,11 @@
 from __future__ import annotations
 
 import dataclasses
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import torch
 
 from magnified.config import ConfigError, load_config
 from magnified.inputs.codec import encode_plan, upsample
@@ -12,7 +14,7 @@ from magnified.inputs.tokenizer import build_tokenizer
 from magnified.io.rollout import RolloutData, RolloutLimits
 from magnified.policy.planner import ModelPlanner
 from magnified.rl.rewards import Reward
-from sim.rollouts import collect_closed_loop_rollouts, collect_highway_rollouts, returns_to_go
+from sim.rollouts import collect, collect_closed_loop_rollouts, collect_highway_rollouts, returns_to_go
 from tests.fixtures import scene_with_overlap_at, straight_road_scene
 from tests.magnified.policy.test_planner import ScriptedPolicy
 
@@ -26,13 +28,13 @@ def planner():
     return ModelPlanner(ScriptedPolicy(tok, encode_plan(STRAIGHT)), tok, cfg)
 
 
-def collect(planner, scenes, samples=2):
+def drive_scenes(planner, scenes, samples=2):
     return collect_closed_loop_rollouts(planner, Reward(planner.cfg.reward), scenes, samples_per_scene=samples,
                                         run="r", actor_id="a0", policy_version=3, seed=1, batch_index=7)
 
 
 def test_every_plan_is_a_rollout_of_its_executed_segment(planner):
-    rollouts = collect(planner, [straight_road_scene()])
+    rollouts = drive_scenes(planner, [straight_road_scene()])
     assert len(rollouts) == 2 * 8  # 2 drives x 80 steps / 10 per re-plan
     for sample in range(2):
         drive = [r for r in rollouts if r.episode_id == f"a0:7:0:{sample}"]
@@ -52,7 +54,7 @@ def test_every_plan_is_a_rollout_of_its_executed_segment(planner):
 
 
 def test_costs_land_on_the_executed_segment_and_come_back_as_return_to_go(planner):
-    rollouts = collect(planner, [scene_with_overlap_at(t=25)], samples=1)  # parked car hit from step 25
+    rollouts = drive_scenes(planner, [scene_with_overlap_at(t=25)], samples=1)  # parked car hit from step 25
     executed = [r.reward_terms["executed"] for r in rollouts]
     assert executed[0] == executed[1] == 0 and executed[2] < 0, executed
     hit = rollouts[2]
@@ -66,6 +68,58 @@ def test_costs_land_on_the_executed_segment_and_come_back_as_return_to_go(planne
     for r in rollouts[:2]:  # no cost of their own: the return to go sits alone on the last executed waypoint
         assert r.token_rewards[r.waypoint_token_ends[1]] == pytest.approx(r.reward_terms["return_to_go"])
         assert np.count_nonzero(r.token_rewards) == 1
+
+
+class BranchPolicy:
+    """Sampling K > 1 plans per input: plan j drives straight on (j even) or stands still (j odd); any other
+    call (the median continuation) drives straight on."""
+
+    device = torch.device("cpu")
+
+    def __init__(self, tokenizer):
+        self.tok = tokenizer
+        self.texts = [encode_plan(STRAIGHT), encode_plan(np.zeros((16, 2)))]
+
+    def sample(self, images, prompt_ids, prompt_mask, *, max_new_tokens, temperature, greedy, generator=None,
+               median=False, samples=1):
+        rows = [self.texts[j % 2 if samples > 1 else 0] for _ in range(images.shape[0]) for j in range(samples)]
+        ids = [list(self.tok.encode(t).ids) + [self.tok.eos_id] for t in rows]
+        n = max(map(len, ids))
+        tokens = torch.tensor([i + [self.tok.pad_id] * (n - len(i)) for i in ids])
+        mask = torch.tensor([[k < len(i) for k in range(n)] for i in ids])
+        return SimpleNamespace(tokens=tokens, logprobs=torch.full((len(ids), n), -0.5) * mask, mask=mask)
+
+
+def test_branches_fork_a_group_at_every_replan_point_and_are_continued_by_the_median_plan(planner):
+    cfg = dataclasses.replace(planner.cfg, actor=dataclasses.replace(planner.cfg.actor, branching=True,
+                                                                     samples_per_scene=2))
+    branched = ModelPlanner(BranchPolicy(planner.tokenizer), planner.tokenizer, cfg)
+    rollouts = collect(branched, Reward(cfg.reward), [scene_with_overlap_at(t=25)], cfg, run="r", actor_id="a0",
+                       policy_version=3, seed=1, batch_index=7)
+    assert len(rollouts) == 2 * 8, "K plans at each of the drive's 8 re-plan points"
+    assert {r.episode_id for r in rollouts} == {"a0:7:0"} and all(r.mode == "closed_loop" for r in rollouts)
+    groups = {}
+    for r in rollouts:
+        groups.setdefault(r.group_id, []).append(r)
+    assert len(groups) == 8 and all(len(g) == 2 for g in groups.values())
+    assert [g[0].replan_index for g in groups.values()] == list(range(8)) and "a0:7:0" in groups
+    assert [g[0].time_index for g in groups.values()] == [10 + 10 * i for i in range(8)], "the drive goes on along branch 0"
+    on, still = groups["a0:7:0"]
+    np.testing.assert_allclose(on.executed_xy, upsample(STRAIGHT, 2.0, 10.0)[:10], atol=1e-3)
+    np.testing.assert_allclose(still.executed_xy, 0.0, atol=1e-3)
+    for r in (on, still):
+        assert r.reward_terms["executed"] == 0  # the car is hit from step 25 on: after the first segment
+        assert r.token_rewards.sum() == pytest.approx(r.reward_terms["return_to_go"], abs=1e-5)
+    # Both continuations drive into the parked car; the branch that stood still for a second hits it a
+    # re-plan later, so its cost comes back discounted once more (gamma_replan = 0.5).
+    assert on.reward_terms["return_to_go"] < still.reward_terms["return_to_go"] < 0
+    assert still.reward_terms["return_to_go"] == pytest.approx(0.5 * on.reward_terms["return_to_go"], rel=0.2)
+
+
+def test_branching_needs_a_world_that_can_be_forked(planner):
+    cfg = load_config("configs/highway.toml", ["actor.mode=closed_loop", "actor.branching=true"])
+    with pytest.raises(ConfigError, match="can't be forked"):
+        collect(planner, Reward(cfg.reward), [], cfg, run="r", actor_id="a", policy_version=0, seed=0)
 
 
 def test_replan_every_must_fall_between_waypoints(planner):
