@@ -1,6 +1,6 @@
 """Benchmark: distributed RLFT rollouts/s into the learner with 2 actor processes vs 1, and the learner step's time
 split; --learner-only: the learner on a fixed batch by rl.freeze; --actor-modes: one actor's rollouts/s closed loop
-against open loop."""
+(unbranched and branching) against open loop."""
 from __future__ import annotations
 
 import argparse
@@ -255,7 +255,7 @@ def actor_rates(config: str, ckpt: Path, scenes: str, num_scenes: int, trials: i
     """Rollouts/s one actor makes in-process from `num_scenes` scenes, in alternating order; medians.
 
     variants "modes": open loop (one plan per sample) against closed loop (a plan per sample and re-plan, and
-    the simulation). "groups": actor.samples_per_scene plans per scene from one encoding of it, against the
+    the simulation), unbranched and with actor.branching. "groups": actor.samples_per_scene plans per scene from one encoding of it, against the
     same plans from that many copies of the scene (each rasterised and encoded)."""
     loaded = load_checkpoint(ckpt)
     cfg = rlft_config(loaded.cfg, load_config(config, overrides))
@@ -265,8 +265,8 @@ def actor_rates(config: str, ckpt: Path, scenes: str, num_scenes: int, trials: i
     k = cfg.actor.samples_per_scene
     ids = dict(run="bench", actor_id="bench-0", policy_version=0)
 
-    def mode(name):
-        c = dataclasses.replace(cfg, actor=dataclasses.replace(cfg.actor, mode=name))
+    def mode(name, branching=False):
+        c = dataclasses.replace(cfg, actor=dataclasses.replace(cfg.actor, mode=name, branching=branching))
         return lambda trial: collect(planner, reward, picks, c, **ids, seed=trial,
                                      generator=torch.Generator().manual_seed(trial))
 
@@ -275,7 +275,8 @@ def actor_rates(config: str, ckpt: Path, scenes: str, num_scenes: int, trials: i
             planner, reward, picks if shared else [s for s in picks for _ in range(k)], samples_per_scene=k if shared
             else 1, **ids, seed=trial, generator=torch.Generator().manual_seed(trial))
 
-    runs = ({"open_loop": mode("open_loop"), "closed_loop": mode("closed_loop")} if variants == "modes"
+    runs = ({"open_loop": mode("open_loop"), "closed_loop": mode("closed_loop"),
+             "branching": mode("closed_loop", True)} if variants == "modes"
             else {"copies": group(False), "shared": group(True)})
     rates: dict[str, list[float]] = {name: [] for name in runs}
     next(iter(runs.values()))(0)  # warm-up
@@ -300,7 +301,8 @@ def main() -> None:
     p.add_argument("--learner-only", action="store_true", help="only the learner's rollouts/s by rl.freeze (no actors)")
     p.add_argument("--learner-steps", type=int, default=3, help="learner steps per setting and trial (fixed batch)")
     p.add_argument("--learner-trials", type=int, default=4, help="trials per setting, in alternating order; median")
-    p.add_argument("--actor-modes", action="store_true", help="only one actor's rollouts/s, closed loop against open loop")
+    p.add_argument("--actor-modes", action="store_true",
+                   help="only one actor's rollouts/s, closed loop (unbranched, branching) against open loop")
     p.add_argument("--actor-groups", action="store_true",
                    help="only one actor's rollouts/s, K = actor.samples_per_scene plans from one encoding per scene "
                         "against K copies of each scene")
@@ -325,24 +327,19 @@ def main() -> None:
             sys.exit(f"no scenes: pass --scenes, or make {DEFAULT_SCENES} with `python -m sim.make_scenes`")
         print(f"checkpoint {ckpt}; scenes {scenes}; config {args.config}; {os.cpu_count()} CPUs", flush=True)
 
-        if args.actor_groups:
-            a = actor_rates(config, ckpt, scenes, args.actor_scenes, args.learner_trials, "groups", args.set)
+        if args.actor_groups or args.actor_modes:
+            a = actor_rates(config, ckpt, scenes, args.actor_scenes, args.learner_trials,
+                            "groups" if args.actor_groups else "modes", args.set)
+            base, other = ("copies", "shared") if args.actor_groups else ("open_loop", "closed_loop")
             print(f"one actor, {args.actor_scenes} scenes x {a['k']} plans a batch ({args.learner_trials} trials, "
-                  f"median; load {os.getloadavg()[0]:.1f}): {a['k']} copies of each scene {a['copies']:.2f} "
-                  f"rollouts/s, one encoding per scene {a['shared']:.2f} rollouts/s (trials {a['trials']})")
-            print(json.dumps({"name": "actor_rollouts_per_s_shared_prefix", "value": round(a["shared"], 3),
-                              "unit": "rollouts/s", "baseline": f"{a['k']} copies of each scene, same run",
-                              "baseline_value": round(a["copies"], 3), "ratio": round(a["shared"] / a["copies"], 3)}))
-            return
-        if args.actor_modes:
-            a = actor_rates(config, ckpt, scenes, args.actor_scenes, args.learner_trials, "modes", args.set)
-            print(f"one actor, {args.actor_scenes} scenes a batch ({args.learner_trials} trials, median; load "
-                  f"{os.getloadavg()[0]:.1f}): open loop {a['open_loop']:.2f} rollouts/s, closed loop "
-                  f"{a['closed_loop']:.2f} rollouts/s (trials {a['trials']})")
-            print(json.dumps({"name": "actor_rollouts_per_s_closed_loop", "value": round(a["closed_loop"], 3),
-                              "unit": "rollouts/s", "baseline": "open-loop actor, same scenes and checkpoint",
-                              "baseline_value": round(a["open_loop"], 3),
-                              "ratio": round(a["closed_loop"] / a["open_loop"], 3)}))
+                  f"median; load {os.getloadavg()[0]:.1f}): " + ", ".join(
+                      f"{name} {v:.2f} rollouts/s" for name, v in a.items() if name not in ("trials", "k"))
+                  + f" (trials {a['trials']})")
+            print(json.dumps({"name": "actor_rollouts_per_s_" + ("shared_prefix" if args.actor_groups else "closed_loop"),
+                              "value": round(a[other], 3), "unit": "rollouts/s",
+                              "baseline": f"{a['k']} copies of each scene, same run" if args.actor_groups
+                              else "open-loop actor, same scenes and checkpoint",
+                              "baseline_value": round(a[base], 3), "ratio": round(a[other] / a[base], 3)}))
             return
         rates = learner_rates(config, ckpt, scenes, args.learner_steps, args.learner_trials)
         base = rates["step_s"]["unshared"]

@@ -226,6 +226,7 @@ class RLFTWorker:
         writer.add_scalar("plans/parse_ok_rate", float(np.mean([r.parse_ok for r in rollouts])), s)
         writer.add_scalar("plans/return", float(np.mean([r.token_rewards.sum() for r in rollouts])), s)
         writer.add_histogram("intake/policy_lag", np.asarray(lags), s)
+        writer.add_scalar("intake/policy_lag_mean", float(np.mean(lags)) if lags else 0.0, s)
         writer.add_scalar("intake/rollouts_per_s", rate, s)
         writer.add_scalar("intake/dropped_stale", self.staleness.dropped, s)
         writer.add_scalar("intake/live_actors", len(endpoint.live_actors()), s)
