@@ -117,7 +117,7 @@ def test_actor_kill_restart_learner_and_junk_messages(tiny_run, tmp_path):
             print("actors output:\n", stop(actors)[-4000:])
             raise
         assert learner.returncode == 0, log[-3000:]
-        assert f"resuming from" in log and f"step {first['step']}" in log
+        assert "resuming from" in log and f"step {first['step']}" in log
         rejected = json.loads(re.search(r"rejected messages: (\{.*\})", log).group(1).replace("'", '"'))
         assert sum(rejected.values()) >= 10, rejected
         finish(actors, 60)

@@ -1,7 +1,7 @@
 """Config loading, overrides and unknown-key errors."""
 import pytest
 
-from magnified.config import ConfigError, describe, load_config, to_toml, apply_overrides
+from magnified.config import ConfigError, describe, load_config, to_toml
 from pathlib import Path
 import tomllib
 
