@@ -5,7 +5,6 @@ import copy
 import dataclasses
 import json
 import math
-import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -20,7 +19,7 @@ from magnified.policy.loading import load_checkpoint
 from magnified.config import Config, SFTConfig
 from magnified.inputs.example import collate, make_example
 from magnified.metrics.planning import ade_fde, logged_future
-from magnified.policy.base import Policy, pick_device, sft_loss
+from magnified.policy.base import Policy, configure_threads, pick_device, sft_loss
 from magnified.policy.registry import build_policy
 from magnified.types.route import with_route
 from magnified.types.scene import Scene
@@ -120,14 +119,6 @@ class Collate:
 
 def _worker_init(_: int) -> None:
     torch.set_num_threads(1)  # workers make rasters; the trainer owns the cores' BLAS threads
-
-
-def configure_threads(num_workers: int) -> int:
-    """Leave one core per data worker: oversubscribed OpenMP threads spin and slow a CPU step several-fold.
-    An explicit OMP_NUM_THREADS wins."""
-    if "OMP_NUM_THREADS" not in os.environ:
-        torch.set_num_threads(max(1, (os.cpu_count() or 1) - num_workers))
-    return torch.get_num_threads()
 
 
 def make_loader(data: SFTData, start: int, batch_size: int, num_batches: int, num_workers: int, rank: int = 0,
@@ -256,7 +247,7 @@ def train_sft(cfg: Config, scenes_glob: str, out_dir: str | Path, eval_glob: str
     out = Path(out_dir)
     device = pick_device()
     if device.type == "cpu":
-        configure_threads(cfg.sft.num_workers)
+        configure_threads(cfg.sft.num_workers, cfg.sft.threads)
     state: dict[str, Any] = {"step": 0, "samples_seen": 0}
     resume_from = latest_checkpoint(out) if resume else None
     if resume and resume_from is None:

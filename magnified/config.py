@@ -102,6 +102,9 @@ class SFTConfig(Section):
     eval_scenes: int = _f(64, "held-out scenes per periodic evaluation", ge=0)
     ckpt_every: int = _f(500, "steps between checkpoints", ge=1)
     num_workers: int = _f(0, "data-loading worker processes (0 = in the training process)", ge=0)
+    threads: int = _f(2, "CPU threads of the trainer's tensor ops; the weights depend on it (the order of float "
+                         "sums), so one seed gives one checkpoint only at a fixed count; 0 = OMP_NUM_THREADS, else "
+                         "the cores less the data workers", ge=0)
     ema_decay: float = _f(0.995, "exponential moving average of the weights that SFT evaluates and saves; 0 = off",
                           ge=0, lt=1)
     time_index_jitter: int = _f(0, "random shift of the current time index for augmentation [steps]", ge=0)

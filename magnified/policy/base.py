@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import abc
+import os
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -228,6 +229,16 @@ def finish_sample(tokens: list[torch.Tensor], logprobs: list[torch.Tensor], eos_
     out = SampleOutput(tokens=tok.masked_fill(~mask, pad_id), logprobs=lp.masked_fill(~mask, 0.0), mask=mask)
     out.validate()
     return out
+
+
+def configure_threads(num_workers: int, threads: int = 0) -> int:
+    """sft.threads > 0: that many on any machine (the weights depend on it); 0: OMP_NUM_THREADS, else a core left
+    per data worker (oversubscribed OpenMP threads spin and slow a CPU step several-fold)."""
+    if threads > 0:
+        torch.set_num_threads(threads)
+    elif "OMP_NUM_THREADS" not in os.environ:
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) - num_workers))
+    return torch.get_num_threads()
 
 
 def pick_device() -> torch.device:
