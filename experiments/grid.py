@@ -15,6 +15,7 @@ SFT_LABELS = {"sft": "SFT", "blackout": "SFT, blackout images", "no_route": "SFT
 DEFAULT_RLFT = "w_o=0.5"
 NO_REWARD = "no_reward"
 SHUFFLED = "shuffled"
+CLOSED_LOOP = "closed_loop"
 RLFT_VARIANTS: dict[str, tuple[str, ...]] = {
     "w_o=0": ("reward.w_o=0.0",),
     "w_o=0.25": ("reward.w_o=0.25",),
@@ -33,8 +34,13 @@ RLFT_VARIANTS: dict[str, tuple[str, ...]] = {
     # The fairer control: the same rewards, each batch's permuted across its plans (the same scale and baseline,
     # no link between a plan and its reward). RLFT must beat it, not only SFT.
     SHUFFLED: ("reward.shuffle=true",),
+    # Closed-loop RLFT: the default cell's learner, its actors driving each scene in the simulator (the same
+    # steps and batch, so the same rollout budget). Evaluated beside it open loop and closed loop with log
+    # and with IDM agents.
+    CLOSED_LOOP: ("actor.mode=closed_loop",),
 }
-CLAIM_CELLS = (DEFAULT_RLFT, NO_REWARD, SHUFFLED)  # run on several RL seeds per SFT seed (--rl-seeds)
+CLAIM_CELLS = (DEFAULT_RLFT, NO_REWARD, SHUFFLED, CLOSED_LOOP)  # run on several RL seeds per SFT seed (--rl-seeds)
+CLOSED_CELLS = (DEFAULT_RLFT, CLOSED_LOOP)  # the RLFT cells evaluated closed loop too
 DEFAULT_ALPHA = "0.7"  # configs/default.toml's rl.alpha: the DEFAULT_RLFT cell is the alpha sweep's 0.7
 W_O_SWEEP = ("w_o=0", "w_o=0.25", DEFAULT_RLFT, "w_o=0.75", "w_o=1")
 ALPHA_SWEEP = ("alpha=0", "alpha=0.1", "alpha=0.3", "alpha=0.5", DEFAULT_RLFT)

@@ -7,8 +7,8 @@ import math
 from pathlib import Path
 
 from experiments.claims import RATE_LABELS, comparison_line, sampled_line
-from experiments.grid import (ABLATION_COLUMNS, ALPHA_SWEEP, DEFAULT_ALPHA, DEFAULT_RLFT, LEVEL_SWEEP, NO_REWARD,
-                              RLFT_VARIANTS, SFT_LABELS, SFT_VARIANTS, SHUFFLED, W_O_SWEEP, eval_dir)
+from experiments.grid import (ABLATION_COLUMNS, ALPHA_SWEEP, CLOSED_LOOP, DEFAULT_ALPHA, DEFAULT_RLFT, LEVEL_SWEEP,
+                              NO_REWARD, RLFT_VARIANTS, SFT_LABELS, SFT_VARIANTS, SHUFFLED, W_O_SWEEP, eval_dir)
 from experiments.report import IMITATION_COLUMNS, PLANNING_COLUMNS, decoding, replan_period
 from sim.compare import Comparison, compare_dirs, compare_pooled, verdict, write_outputs
 
@@ -42,7 +42,7 @@ def run_dirs(root: Path, name: str, seeds: list[int], loop: str, rl_seeds: int) 
 def collect(root: Path, seeds: list[int], rl_seeds: int = 1) -> dict:
     """{loop: {name: {metric: [value per run]}}} from every finished evaluation under root/eval; a run is a seed
     (SFT) or a seed.RL-seed pair (RLFT)."""
-    out: dict = {"open": {}, "closed": {}}
+    out: dict = {"open": {}, "closed": {}, "closed_idm": {}}
     names = (["constant_velocity"] + list(SFT_VARIANTS) + [f"rlft_{v}" for v in RLFT_VARIANTS])
     for loop in out:
         key = "open_loop" if loop == "open" else "closed_loop"
@@ -85,6 +85,8 @@ def rlft_label(variant: str) -> str:
         return "RLFT, no reward (control)"
     if variant == SHUFFLED:
         return "RLFT, shuffled reward (control)"
+    if variant == CLOSED_LOOP:
+        return "RLFT, closed-loop actors"
     key, value = variant.split("=")
     return f"RLFT, {'α' if key == 'alpha' else key} = {value}"
 
@@ -126,14 +128,17 @@ def claim_section(root: Path, seeds: list[int], rl_seeds: int) -> list[str]:
              (f"rlft_{SHUFFLED}", "sft", "the shuffled-reward control vs SFT", False),
              (f"rlft_{NO_REWARD}", "sft", "the no-reward control vs SFT", False),
              (f"rlft_{DEFAULT_RLFT}", f"rlft_{SHUFFLED}", "RLFT vs the shuffled-reward control", True),
-             (f"rlft_{DEFAULT_RLFT}", f"rlft_{NO_REWARD}", "RLFT vs the no-reward control", True)]
+             (f"rlft_{DEFAULT_RLFT}", f"rlft_{NO_REWARD}", "RLFT vs the no-reward control", True),
+             (f"rlft_{CLOSED_LOOP}", "sft", "closed-loop RLFT vs SFT", False),
+             (f"rlft_{CLOSED_LOOP}", f"rlft_{DEFAULT_RLFT}", "closed-loop RLFT vs open-loop RLFT", True)]
     for other, base, what, paired_seeds in cells:
-        for loop, section in (("open", "open_loop"), ("closed", "closed_loop")):
+        for loop, section in (("open", "open_loop"), ("closed", "closed_loop"), ("closed_idm", "closed_loop")):
             c, runs = pooled(root, base, other, seeds, loop, rl_seeds, paired_seeds)
             if c is None:
                 continue
             write_outputs(c, root / "compare" / f"{other}_vs_{base}_{loop}")
-            lines.append(comparison_line(f"{what} (pooled over {len(runs)} runs)", c, section))
+            agents = ", IDM agents" if loop == "closed_idm" else ""
+            lines.append(comparison_line(f"{what}{agents} (pooled over {len(runs)} runs)", c, section))
             if loop == "open" and (s := sampled_line(what, c)):
                 lines.append(s)
             if len(runs) > 1:

@@ -34,8 +34,8 @@ import time
 from pathlib import Path
 
 from experiments.grid_report import update_readme, write_report
-from experiments.grid import (CLAIM_CELLS, DEFAULT_RLFT, OPEN_LOOP_K, RLFT_VARIANTS, SFT_VARIANTS, Step, eval_dir,
-                              final_checkpoint, rl_seed_value, rlft_dir, sft_dir)
+from experiments.grid import (CLAIM_CELLS, CLOSED_CELLS, CLOSED_LOOP, OPEN_LOOP_K, RLFT_VARIANTS, SFT_VARIANTS, Step,
+                              eval_dir, final_checkpoint, rl_seed_value, rlft_dir, sft_dir)
 from experiments.launch import free_port, loopback_args
 from magnified.errors import add_debug_flag, run_command
 
@@ -54,15 +54,18 @@ def plan(args: argparse.Namespace) -> list[Step]:
         for loop in loops:
             out = eval_dir(root, name, seed, loop, rl_seed)
             k = OPEN_LOOP_K if loop == "open" else None
+            agents = ["--agents", "idm"] if loop == "closed_idm" else []
             sampled = samples and loop == "open" and args.samples > 0  # the claim's cells: sampled-plan cost too
             steps.append(Step(
                 f"eval/{loop}/{out.name}",
                 [*py, "-m", "sim.closed_loop_eval", "--policy", policy, "--out", str(out), *eval_scenes,
                  "--num-scenes", str(args.num_eval_scenes if loop == "open" else args.num_closed_scenes),
                  "--workers", str(args.eval_workers), *common,
-                 *(["--replan-every", str(k)] if k else []), *(["--samples", str(args.samples)] if sampled else [])],
+                 *(["--replan-every", str(k)] if k else []), *agents,
+                 *(["--samples", str(args.samples)] if sampled else [])],
                 out, needs))
 
+    closed = ("closed", "closed_idm") if CLOSED_LOOP in args.rlft_variants else ("closed",)  # IDM: for that cell
     evaluate("constant_velocity", None, "constant_velocity", (), ("open", "closed"))
     for seed in args.seeds:
         for variant, sets in SFT_VARIANTS.items():
@@ -74,7 +77,7 @@ def plan(args: argparse.Namespace) -> list[Step]:
                 [*py, "-m", "learner", "--stage", "sft", "--out", str(out), *scenes, *sft_eval, *common,
                  f"--set=sft.seed={seed}", *[f"--set={s}" for s in sets]],
                 out, resumable=True))
-            loops = ("open", "closed") if variant == "sft" else ("open",)
+            loops = ("open", *closed) if variant == "sft" else ("open",)
             evaluate(variant, seed, f"@{out}", (f"sft/{out.name}",), loops, samples=variant == "sft")
         base = f"sft/{sft_dir(root, 'sft', seed).name}"
         for variant, sets in RLFT_VARIANTS.items():
@@ -93,7 +96,7 @@ def plan(args: argparse.Namespace) -> list[Step]:
                     companion=None if serial else [*py, "-m", "actors", "--n", str(args.actors), "--run", out.name,
                                                    *scenes, *actor_sets(common), *seeds,
                                                    *actor_sets([f"--set={s}" for s in sets])]))
-                loops = ("open", "closed") if variant == DEFAULT_RLFT else ("open",)
+                loops = ("open", *closed) if variant in CLOSED_CELLS else ("open",)
                 evaluate(f"rlft_{variant}", seed, f"@{out}", (f"rlft/{out.name}",), loops, rl_seed=r,
                          samples=variant in CLAIM_CELLS)
     return steps

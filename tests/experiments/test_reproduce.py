@@ -72,8 +72,10 @@ def test_plan_counts_the_whole_grid_and_resumes_interrupted_training(tmp_path, c
     args = reproduce.parse_args(["--out", str(tmp_path), "--seeds", "0", "1"])
     steps = reproduce.plan(args)
     names = [s.name for s in steps]
-    rl_runs = 9 + 3 * 3  # the ablations once, the claim's cells (w_o = 0.5, both controls) on 3 RL seeds
-    per_seed = 3 + 4 + rl_runs + rl_runs + 3  # SFT runs, their evals (SFT closed too), RLFT runs, evals (+ closed)
+    rl_runs = 9 + 4 * 3  # the ablations once, the claim's cells (w_o = 0.5, both controls, closed loop) on 3 RL seeds
+    # SFT runs, their evals (SFT closed loop with log and IDM agents too), RLFT runs, their evals (the open- and
+    # the closed-loop cell closed loop too, with log and IDM agents)
+    per_seed = 3 + 5 + rl_runs + rl_runs + 2 * 2 * 3
     assert len(steps) == 2 + 2 * per_seed and len(set(names)) == len(names)
     by_name = {s.name: s for s in steps}
     assert all(n in by_name and names.index(n) < names.index(s.name) for s in steps for n in s.needs), \
@@ -91,6 +93,9 @@ def test_plan_counts_the_whole_grid_and_resumes_interrupted_training(tmp_path, c
     assert "--samples" not in by_name["eval/open/rlft_w_o0.25_s0_r0"].argv
     closed = by_name["eval/closed/sft_s0"].argv
     assert closed[closed.index("--num-scenes") + 1] == "500" and "--replan-every" not in closed
+    assert "--agents" not in closed and "--agents" in by_name["eval/closed_idm/rlft_closed_loop_s1_r2"].argv
+    closed_rl = by_name["rlft/closed_loop_s0_r1"]
+    assert "--set=actor.mode=closed_loop" in closed_rl.argv and "--set=actor.mode=closed_loop" in closed_rl.companion
     serial = {s.name: s for s in reproduce.plan(reproduce.parse_args(["--out", str(tmp_path), "--rlft-mode",
                                                                       "serial"]))}["rlft/w_o0.25_s1_r0"]
     assert "--serial" in serial.argv and serial.companion is None
@@ -156,6 +161,20 @@ def test_report_pools_the_claim_over_runs_and_judges_it_against_the_controls(tmp
     report = reproduce_report.write_report(tmp_path, [0, 1], rl_seeds=2).read_text()
     line = next(x for x in report.splitlines() if x.startswith("- RLFT vs SFT (pooled over 4 runs), open loop"))
     assert "**not shown** (ADE@8s's interval reaches past +10 %)" in line
+
+
+def test_the_closed_loop_cell_is_judged_against_sft_and_the_open_loop_cell_with_log_and_idm_agents(tmp_path):
+    for loop in ("open", "closed", "closed_idm"):
+        fake_eval(tmp_path, "sft", 0, loop, overlap=60, offroad=40)
+        for r in (0, 1):
+            fake_eval(tmp_path, "rlft_w_o=0.5", 0, loop, r, overlap=50, offroad=40)
+            fake_eval(tmp_path, f"rlft_{grid.CLOSED_LOOP}", 0, loop, r, overlap=20 if loop != "open" else 50, offroad=40)
+    report = reproduce_report.write_report(tmp_path, [0], rl_seeds=2).read_text().splitlines()
+    idm = next(x for x in report if x.startswith("- closed-loop RLFT vs open-loop RLFT, IDM agents (pooled over 2 runs), "
+                                                   "closed loop"))
+    assert "overlap rate 0.167 → 0.067" in idm
+    assert any(x.startswith("- closed-loop RLFT vs SFT (pooled over 2 runs), open loop") for x in report)
+    assert any(x.startswith("- closed-loop RLFT vs SFT, IDM agents (pooled over 2 runs), closed loop") for x in report)
 
 
 def test_the_claim_pools_only_the_runs_both_sides_have(tmp_path):
