@@ -187,13 +187,14 @@ def test_summary_json_written(scenes, tmp_path):
 
 
 def test_one_seed_gives_one_checkpoint_whatever_the_environment_threads(scenes, tmp_path):
-    """sft.threads fixes the trainer's thread count: OMP_NUM_THREADS 1 or 2 gives the same weights; another
-    sft.threads gives other weights (the float sums' order), which is why it is fixed."""
-    def weights(name, omp, threads):
-        subprocess.run(sft_cli(scenes, tmp_path / name, "--max-steps", "4", "--set", f"sft.threads={threads}"),
-                       check=True, env={**ENV, "OMP_NUM_THREADS": omp}, cwd=ROOT, capture_output=True, timeout=300)
-        return load_file(str(latest_checkpoint(tmp_path / name) / "model.safetensors"))
+    """sft.threads fixes the trainer's thread count whatever the process had (an OMP_NUM_THREADS of 1 or 2);
+    another sft.threads gives other weights (the float sums' order), which is why it is fixed."""
+    def weights(name, before, threads):
+        torch.set_num_threads(before)
+        cfg = load_config(TINY, ["sft.steps=4", "sft.eval_every=0", f"sft.threads={threads}"])
+        done = train_sft(cfg, scenes[0], tmp_path / name, eval_glob=scenes[1], progress=False)
+        return load_file(str(done.checkpoint / "model.safetensors"))
 
-    a, b, c = weights("a", "1", 2), weights("b", "2", 2), weights("c", "2", 1)
+    a, b, c = weights("a", 1, 2), weights("b", 2, 2), weights("c", 2, 1)
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert any(not torch.equal(a[k], c[k]) for k in a)
