@@ -90,7 +90,8 @@ def test_serial_rlft_on_branched_closed_loop_drives_with_informative_scenes(tiny
     rl.scene_selection = informative runs alongside (the screening needs groups)."""
     root, init = tiny
     serial(root, init, tmp_path / "b", 2, "--set", "actor.mode=closed_loop", "--set", "actor.branching=true",
-           "--set", "actor.samples_per_scene=2", "--set", "rl.baseline=group", "--set", "rl.scene_selection=informative")
+           "--set", "actor.replan_every=40", "--set", "actor.samples_per_scene=2", "--set", "rl.baseline=group",
+           "--set", "rl.scene_selection=informative")  # 2 re-plans x 2 branches: one scene fills a batch of 4
     rollouts = list(iter_archive(tmp_path / "b" / "rollouts"))
     assert len(rollouts) == 2 * 4 and all(r.mode == "closed_loop" for r in rollouts)
     groups = {}
