@@ -255,8 +255,9 @@ def actor_rates(config: str, ckpt: Path, scenes: str, num_scenes: int, trials: i
     """Rollouts/s one actor makes in-process from `num_scenes` scenes, in alternating order; medians.
 
     variants "modes": open loop (one plan per sample) against closed loop (a plan per sample and re-plan, and
-    the simulation), unbranched and with actor.branching. "groups": actor.samples_per_scene plans per scene from one encoding of it, against the
-    same plans from that many copies of the scene (each rasterised and encoded)."""
+    the simulation), unbranched and with actor.branching. "groups": actor.samples_per_scene plans per scene
+    from one encoding of it, against the same plans from that many copies of the scene (each rasterised and
+    encoded)."""
     loaded = load_checkpoint(ckpt)
     cfg = rlft_config(loaded.cfg, load_config(config, overrides))
     planner, reward = ModelPlanner(loaded.policy, loaded.tokenizer, cfg), Reward(cfg.reward)

@@ -218,10 +218,11 @@ class HFPolicy(Policy):
                          cache=None if use_cache else False, logits_to_keep=1)  # prefill: vision + prefix, once
         if K > 1:  # row b * K + j continues input b: the prefill's logits and KV cache are expanded
             ids, attn, types = (t.repeat_interleave(K, 0) for t in (ids, attn, types))
-            pre = replace(pre, input_ids=ids, pixel_values=pre.pixel_values.repeat_interleave(K, 0))
             out.logits = out.logits.repeat_interleave(K, 0)
             if use_cache:
                 self._cache_of(out).batch_repeat_interleave(K)
+            else:  # the full recompute re-reads the images at every step
+                pre = replace(pre, input_ids=ids, pixel_values=pre.pixel_values.repeat_interleave(K, 0))
         B = ids.shape[0]
         done = torch.zeros(B, dtype=torch.bool, device=ids.device)  # (B,)
         tokens, logprobs = [], []

@@ -1,9 +1,9 @@
 """Which scenes an actor samples: uniformly, or mostly the informative ones (rl.scene_selection).
 
 A scene is informative for the current policy when the plans sampled for it differ in cost: only then does a
-group baseline see a contrast between its plans (a group whose returns are all equal carries no gradient). In
-most scenes every sampled plan is clean, so a uniform batch spends most of its rollouts on groups that teach
-nothing.
+group baseline see a contrast between its plans (a group whose returns are all equal carries no gradient). With
+few plans a scene many groups are all clean; at 4 plans a scene about 55-61 % of uniform groups already
+differed (docs/notebook.md, where this selection is measured against uniform).
 
 Screening is done by sampling itself: every group an actor samples is scored anyway, and that score tells
 whether its scene is informative for the policy that sampled it. The first batches are uniform (the screening
