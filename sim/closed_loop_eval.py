@@ -26,7 +26,6 @@ from sim.eval.baselines import POLICIES, make_planner, policy_name
 from magnified.errors import add_debug_flag, run_command
 from magnified.io.checkpoint import CheckpointError, latest_checkpoint
 from sim.scenes.womd import SceneDataset
-from sim.eval.highway_live import evaluate_highway
 from sim.eval import outputs as eval_report, video as vid
 from sim.eval.outputs import table
 from sim.eval.results import Summary
@@ -112,6 +111,8 @@ def run(policy: str, scenes_spec: str | list[str], cfg: Config, video: int = 0,
         progress: bool = True) -> tuple[list[SceneResult], Timing]:
     """Evaluate `policy` on the scenes; returns per-scene results in scene order and the time split."""
     if isinstance(scenes_spec, str) and scenes_spec.startswith(LIVE_HIGHWAY):
+        from sim.eval.highway_live import evaluate_highway  # highway-env costs seconds to import
+
         if cfg.eval.samples > 0:
             raise NotImplementedError("--samples scores log scenes; live highway-env episodes have no fixed log to sample on")
         n = cfg.eval.num_scenes if cfg.eval.num_scenes > 0 else cfg.data.num_eval_scenes

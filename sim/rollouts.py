@@ -27,7 +27,6 @@ from magnified.types.route import with_route
 from magnified.types.scene import Scene
 from sim import simulator
 from sim.eval.closed_loop import EvalSettings, LogReplayWorld, Timing, World, call_planner, plan_to_world, replan_loop
-from sim.eval.highway_live import HighwayWorld, record_clean_episodes
 from sim.eval.samples import sampling_planner
 
 
@@ -113,6 +112,8 @@ def collect_highway_rollouts(planner, reward: Reward, num_episodes: int, *, samp
                              cfg: Config | None = None) -> list[RolloutData]:
     """Closed-loop rollouts on live highway-env episodes (data.highway_env), its own reactive IDM traffic
     around the ego: `num_episodes` fresh clean episodes, `samples_per_scene` live copies of each."""
+    from sim.eval.highway_live import HighwayWorld, record_clean_episodes  # highway-env costs seconds to import
+
     cfg = cfg or planner.cfg
     settings = closed_loop_settings(cfg, seed)
     seeds, logs = record_clean_episodes(cfg.data.highway_env, num_episodes, seed * 1_000_003 + batch_index)

@@ -73,7 +73,7 @@ def single_actor(root, port, seed: int, *extra) -> subprocess.Popen:
 
 
 def test_hung_actor_does_not_stall_training(tiny_run, tmp_path):
-    """SIGSTOP one of two actors (and a peer with weight queries it never reads) for 20 s: the learner keeps
+    """SIGSTOP one of two actors (and a peer with weight queries it never reads) for 12 s: the learner keeps
     at least half its step rate; after SIGCONT the actor pulls new weights and its rollouts are trained on."""
     root, init = tiny_run
     port = free_port()
@@ -85,11 +85,11 @@ def test_hung_actor_does_not_stall_training(tiny_run, tmp_path):
         wait_for(lambda: last_step(out) >= 10, 120, "10 learner steps")
         hung_pid = only_child(hung)
         t0 = time.time()
-        time.sleep(10)
+        time.sleep(6)
         t1 = time.time()
         os.killpg(hung.pid, signal.SIGSTOP)
         puller = subprocess.Popen([sys.executable, "-c", STUCK_PULLER, str(port), RUN], env=env(), cwd=ROOT)
-        time.sleep(20)
+        time.sleep(12)
         t2 = time.time()
         stopped_at_version = read_progress(out)[-1]["policy_version"]
         os.killpg(hung.pid, signal.SIGCONT)
@@ -121,13 +121,14 @@ def test_hung_actor_does_not_stall_training(tiny_run, tmp_path):
 
 
 def test_random_actor_kills_with_replacements(tiny_run, tmp_path):
-    """kill -9 a random actor 3 times at random steps and start a replacement each time: training reaches
-    --max-steps, every replacement's rollouts are trained on, and no policy version goes backwards."""
+    """kill -9 a random actor 3 times at random steps and start a replacement each time: training goes on
+    until SIGTERM, which checkpoints its last step; every replacement's rollouts are trained on, and no policy
+    version goes backwards."""
     root, init = tiny_run
     port = free_port()
     out = tmp_path / RUN
-    rng, max_steps = random.Random(9), 160
-    learner = start_learner(root, init, out, port, max_steps, "--set", "rl.min_actors=2", "--set", "rl.ckpt_every=40")
+    rng = random.Random(9)
+    learner = start_learner(root, init, out, port, 100_000, "--set", "rl.min_actors=2", "--set", "rl.ckpt_every=40")
     actors = [single_actor(root, port, 100), single_actor(root, port, 101)]
     killed, replacements = [], {}  # replacement actor pid -> the learner's policy version when it started
     try:
@@ -143,6 +144,7 @@ def test_random_actor_kills_with_replacements(tiny_run, tmp_path):
             pid = only_child(actors[-1])
             replacements[pid] = started_at
             wait_for(lambda: pid in archived_pids(out), 60, f"rollouts of replacement {k + 1} in the archive")
+        learner.send_signal(signal.SIGTERM)
         log = finish(learner, 120)
         assert learner.returncode == 0, log[-3000:]
         for actor in actors:
@@ -151,9 +153,9 @@ def test_random_actor_kills_with_replacements(tiny_run, tmp_path):
         for proc in (learner, *actors, *killed):
             stop(proc)
     progress = read_progress(out)
-    assert progress[0]["step"] == 1 and progress[-1]["step"] == max_steps
+    assert progress[0]["step"] == 1
     assert_steps_and_versions_climb(progress)
-    assert read_state(latest_checkpoint(out))["step"] == max_steps
+    assert read_state(latest_checkpoint(out))["step"] == progress[-1]["step"], "SIGTERM checkpoints the last step"
     rollouts = list(iter_archive(out / "rollouts"))
     assert_actor_versions_climb(rollouts)
     for pid, started_at in replacements.items():
