@@ -1,0 +1,121 @@
+"""Did a run lower the cost of its own samples? Sampled cost by policy version, read from a run's MCAP archive.
+
+`python -m magnified.rl.trend RUN` splits the archived rollouts into equal-width bins of policy version and
+compares the last bin with the first: the overlap and off-road rates and the mean return of the plans the
+policy sampled on its own training scenes. The plans of one scene's group are not independent, so each
+group (the K plans sampled for one scene, `group_id`) is one unit: its mean cost. The comparison is a
+Welch t-test on the units' means with its 95 % interval (scipy.stats.ttest_ind); the scenes of two bins
+differ, so this is not a paired test, and its intervals are wider than `sim.compare`'s.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import defaultdict
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy import stats
+
+from magnified.io.archive import ArchiveError, iter_archive
+
+METRICS = ("overlap_rate", "offroad_rate", "return")
+
+
+@dataclass
+class Shift:
+    """One metric's mean in the first and the last bin, their difference with a 95 % interval and p."""
+
+    first: float
+    last: float
+    difference: float
+    ci: tuple[float, float]
+    p: float
+
+    @property
+    def relative_change(self) -> float:
+        return self.difference / abs(self.first) if self.first else float("nan")
+
+
+def units(rollouts) -> dict[str, np.ndarray]:
+    """One row per group of plans (a rollout without a group id is its own): the group's mean policy version
+    and its mean overlap indicator, off-road indicator and return."""
+    groups: dict[str, list] = defaultdict(list)
+    for i, r in enumerate(rollouts):
+        groups[f"{r.actor_id}/{r.group_id}" if r.group_id else f"#{i}"].append(
+            (r.policy_version, float((r.overlap_counts > 0).any()), float(r.offroad.any()), float(r.token_rewards.sum())))
+    rows = np.array([np.mean(g, axis=0) for g in groups.values()]).reshape(-1, 4)
+    return {"version": rows[:, 0], "overlap_rate": rows[:, 1], "offroad_rate": rows[:, 2], "return": rows[:, 3]}
+
+
+def trend(rollouts, bins: int = 5) -> dict:
+    """Per-bin means and the last bin against the first (see the module docstring)."""
+    u = units(list(rollouts))
+    if len(u["version"]) == 0:
+        raise ValueError("the archive holds no rollouts")
+    lo, hi = float(u["version"].min()), float(u["version"].max())
+    edges = np.linspace(lo, hi, bins + 1)
+    index = np.clip(np.searchsorted(edges, u["version"], side="right") - 1, 0, bins - 1)
+    table = []
+    for b in range(bins):
+        sel = index == b
+        table.append({"versions": [float(edges[b]), float(edges[b + 1])], "units": int(sel.sum()),
+                      **{m: float(u[m][sel].mean()) if sel.any() else float("nan") for m in METRICS}})
+    first, last = index == 0, index == bins - 1
+    shifts = {}
+    if first.sum() >= 2 and last.sum() >= 2 and hi > lo:
+        for m in METRICS:
+            a, b = u[m][first], u[m][last]
+            if np.ptp(np.concatenate([a, b])) == 0:  # every unit the same: no change, and t is undefined
+                shifts[m] = Shift(float(a.mean()), float(b.mean()), 0.0, (0.0, 0.0), 1.0)
+                continue
+            res = stats.ttest_ind(b, a, equal_var=False)
+            ci = res.confidence_interval(0.95)
+            shifts[m] = Shift(float(a.mean()), float(b.mean()), float(b.mean() - a.mean()),
+                              (float(ci.low), float(ci.high)), float(res.pvalue))
+    return {"units": int(len(u["version"])), "versions": [lo, hi], "bins": table, "last_vs_first": shifts}
+
+
+def format_trend(t: dict, source: str) -> str:
+    lines = [f"sampled cost by policy version, {source}: {t['units']} groups of plans, versions "
+             f"{t['versions'][0]:.0f}..{t['versions'][1]:.0f}",
+             f"{'versions':>12} {'groups':>7} {'overlap':>8} {'off-road':>9} {'return':>8}"]
+    for b in t["bins"]:
+        lines.append(f"{b['versions'][0]:5.1f}-{b['versions'][1]:<6.1f} {b['units']:7d} {b['overlap_rate']:8.3f} "
+                     f"{b['offroad_rate']:9.3f} {b['return']:8.3f}")
+    if not t["last_vs_first"]:
+        lines.append("too few groups or versions to compare the last bin with the first")
+        return "\n".join(lines)
+    lines.append("last bin against the first (Welch t on group means; the scenes differ, not paired):")
+    for m, s in t["last_vs_first"].items():
+        rel = f" ({100 * s.relative_change:+.1f} %)" if np.isfinite(s.relative_change) else ""
+        lines.append(f"  {m:12} {s.first:.3f} -> {s.last:.3f}: {s.difference:+.3f}, 95 % CI "
+                     f"[{s.ci[0]:+.3f}, {s.ci[1]:+.3f}]{rel}, p = {s.p:.2g}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m magnified.rl.trend", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("path", help="an archive file, RUN/rollouts or RUN")
+    parser.add_argument("--bins", type=int, default=5, help="equal-width bins of policy version (default 5)")
+    parser.add_argument("--json", action="store_true", help="print the result as JSON")
+    args = parser.parse_args(argv)
+    if args.bins < 2:
+        parser.error("--bins must be at least 2")
+    try:
+        t = trend(iter_archive(args.path), args.bins)
+    except (ArchiveError, ValueError) as e:
+        print(f"error: {args.path}: {e}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps({**t, "last_vs_first": {m: {**asdict(s), "relative_change": s.relative_change}
+                                                 for m, s in t["last_vs_first"].items()}}, indent=1))
+    else:
+        print(format_trend(t, args.path))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,68 @@
+"""Sampled cost by policy version, read back from a real MCAP archive."""
+import dataclasses
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from magnified.io.archive import ArchiveWriter, iter_archive
+from magnified.io.rollout import example_rollout
+from magnified.rl.trend import trend, units
+
+from tests.processes import ROOT
+
+
+def plan(version, group, overlap, offroad=False, reward=0.0):
+    r = example_rollout(version * 100 + abs(group), policy_version=version, num_agents=2)
+    counts = np.zeros_like(r.overlap_counts)
+    counts[-1] = int(overlap)
+    rewards = np.zeros_like(r.token_rewards)
+    rewards[-1] = reward
+    return dataclasses.replace(r, group_id=f"v{version}g{group}" if group >= 0 else "", overlap_counts=counts,
+                               offroad=np.full_like(r.offroad, offroad), token_rewards=rewards)
+
+
+def archive(tmp_path, rollouts):
+    with ArchiveWriter(tmp_path, {"rl": {}}, run="trend") as w:
+        w.write(rollouts)
+    return tmp_path / "rollouts"
+
+
+def test_a_group_of_plans_is_one_unit():
+    rows = units([plan(0, 1, True), plan(0, 1, False), plan(0, -1, True), plan(0, -1, True)])
+    assert sorted(rows["overlap_rate"].tolist()) == [0.5, 1.0, 1.0], "one group of 2, two plans without a group"
+
+
+def test_last_bin_against_the_first_matches_welch_on_group_means(tmp_path):
+    rng = np.random.default_rng(0)
+    first = rng.random(40) < 0.4  # per group: both plans overlap or neither
+    last = rng.random(40) < 0.1
+    rollouts = []
+    for v, draws in ((0, first), (9, last)):
+        for g, hit in enumerate(draws):
+            rollouts += [plan(v, g, hit, reward=-float(hit)), plan(v, g, hit, reward=-float(hit))]
+    rollouts += [plan(5, g, True) for g in range(3)]  # a middle bin
+    t = trend(iter_archive(archive(tmp_path, rollouts)))
+    assert t["units"] == 83 and [b["units"] for b in t["bins"]] == [40, 0, 3, 0, 40]
+    s = t["last_vs_first"]["overlap_rate"]
+    want = stats.ttest_ind(last.astype(float), first.astype(float), equal_var=False)
+    assert s.difference == pytest.approx(last.mean() - first.mean())
+    assert s.p == pytest.approx(want.pvalue) and s.ci[0] == pytest.approx(want.confidence_interval().low)
+    assert s.p < 0.05 and s.ci[1] < 0
+    assert t["last_vs_first"]["return"].difference == pytest.approx(first.mean() - last.mean())
+    off = t["last_vs_first"]["offroad_rate"]
+    assert (off.difference, off.p) == (0.0, 1.0), "no unit ever off road: no change, p = 1"
+
+
+def test_the_command_prints_the_table_and_refuses_an_empty_archive(tmp_path):
+    path = archive(tmp_path / "run", [plan(v, g, g % 2 == 0) for v in range(4) for g in range(4)])
+    out = subprocess.run([sys.executable, "-m", "magnified.rl.trend", str(path.parent), "--bins", "2"],
+                         capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    assert "16 groups of plans, versions 0..3" in out.stdout and "overlap_rate 0.500 -> 0.500" in out.stdout
+    (tmp_path / "empty").mkdir()
+    out = subprocess.run([sys.executable, "-m", "magnified.rl.trend", str(tmp_path / "empty")],
+                         capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 2 and out.stderr.startswith("error: ") and len(out.stderr.strip().splitlines()) == 1
