@@ -8,8 +8,9 @@ from pathlib import Path
 
 from experiments.claims import RATE_LABELS, comparison_line, sampled_line
 from experiments.grid import (ABLATION_COLUMNS, ALPHA_SWEEP, CLOSED_LOOP, DEFAULT_ALPHA, DEFAULT_RLFT, LEVEL_SWEEP,
-                              NO_REWARD, RLFT_VARIANTS, SFT_LABELS, SFT_VARIANTS, SHUFFLED, W_O_SWEEP, eval_dir)
+                              NO_REWARD, RLFT_VARIANTS, SFT_LABELS, SFT_VARIANTS, SHUFFLED, W_O_SWEEP, eval_dir, rlft_dir)
 from experiments.report import IMITATION_COLUMNS, PLANNING_COLUMNS, decoding, replan_period
+from magnified.rl.trend import TREND_PREFACE, run_trend, trend_line
 from sim.compare import Comparison, compare_dirs, compare_pooled, verdict, write_outputs
 
 
@@ -234,6 +235,10 @@ def write_report(root: Path, seeds: list[int], rl_seeds: int = 1) -> Path:
             "intervals. The claim holds when overlap and off-road rates both fall with p < 0.05 (open loop) and "
             "ADE@8s's interval ends at or below +10 %; otherwise it is not shown. The pooled pairs share each scene "
             "across runs, so read p as a summary over runs.", ""] + (claims or ["- not evaluated yet"]) + [""]
+    trends = [trend_line(f"{rlft_label(v)}, seed {s}.{r}", t) for v in (DEFAULT_RLFT, SHUFFLED, NO_REWARD, CLOSED_LOOP)
+              for s in seeds for r in range(rl_seeds) if (t := run_trend(rlft_dir(root, v, s, r))) is not None]
+    if trends:
+        out += ["## Sampled cost on the training scenes, by policy version", "", TREND_PREFACE, ""] + trends + [""]
     controls = {f"rlft_{v}": rlft_label(v) for v in (NO_REWARD, SHUFFLED)}
     if any(name in opened for name in controls):
         labels = {"sft": "SFT", **controls, f"rlft_{DEFAULT_RLFT}": rlft_label(DEFAULT_RLFT)}

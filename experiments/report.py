@@ -10,6 +10,7 @@ from pathlib import Path
 from experiments.claims import comparison_line, sampled_line
 from sim.compare import VERDICT_MAX_ADE_RELATIVE, VERDICT_MAX_P, compare_dirs, write_outputs
 from magnified.errors import add_debug_flag, run_command
+from magnified.rl.trend import TREND_PREFACE, run_trend, trend_line
 
 PLANNING_COLUMNS = (("ade_8s", "ADE@8s [m]"), ("overlap_rate", "Overlap Rate"), ("overlap_count", "Overlap Count"),
                     ("offroad_rate", "Off-Road Rate"), ("route_progress", "Route Progress"))
@@ -157,6 +158,10 @@ def demo_report(demo_dir: Path, elapsed_s: float | None) -> Path:
                 f"The claim holds when overlap and off-road rates both fall with McNemar p < {VERDICT_MAX_P} (open "
                 f"loop, median plan) and ADE@8s's interval ends at or below {100 * VERDICT_MAX_ADE_RELATIVE:+.0f} %; "
                 "otherwise it is not shown.", ""] + claims + [""]
+    trends = [trend_line(label, t) for label, run in (("RLFT", "rlft"), ("the shuffled-reward control", "control"))
+              if (t := run_trend(demo_dir / run)) is not None]
+    if trends:
+        out += ["## Sampled cost on the training scenes, by policy version", "", TREND_PREFACE, ""] + trends + [""]
     out += ["## Imitation, open loop", "", table(opened, "open_loop", IMITATION_COLUMNS), ""]
     if opened:
         planning_plot({**opened, **{k: {**v, "closed_loop": closed.get(k, v)["closed_loop"]} for k, v in opened.items()}},

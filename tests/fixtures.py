@@ -270,3 +270,25 @@ def eval_lines(overlap, offroad=None, ade=None, closed=True, **kw):
         rec = metric_record(overlap[i], offroad[i], float(ade[i]))
         out.append(scene_line(i, rec, metric_record(overlap[i], offroad[i], 2 * float(ade[i])) if closed else None, **kw))
     return out
+
+
+def costed_rollout(version: int, group: int, overlap: bool, offroad: bool = False, reward: float = 0.0):
+    """A rollout of policy `version` in group `group` (< 0: no group id) whose last waypoint overlaps or not."""
+    from magnified.io.rollout import example_rollout
+
+    r = example_rollout(version * 100 + abs(group), policy_version=version, num_agents=2)
+    counts = np.zeros_like(r.overlap_counts)
+    counts[-1] = int(overlap)
+    rewards = np.zeros_like(r.token_rewards)
+    rewards[-1] = reward
+    return dataclasses.replace(r, group_id=f"v{version}g{group}" if group >= 0 else "", overlap_counts=counts,
+                               offroad=np.full_like(r.offroad, offroad), token_rewards=rewards)
+
+
+def write_archive(run_dir, rollouts):
+    """A real MCAP archive of `rollouts` in run_dir/rollouts; returns that directory."""
+    from magnified.io.archive import ArchiveWriter
+
+    with ArchiveWriter(run_dir, {"rl": {}}, run="fixture") as w:
+        w.write(rollouts)
+    return run_dir / "rollouts"

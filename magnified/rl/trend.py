@@ -14,11 +14,12 @@ import json
 import sys
 from collections import defaultdict
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy import stats
 
-from magnified.io.archive import ArchiveError, iter_archive
+from magnified.io.archive import ArchiveError, archive_files, iter_archive
 
 METRICS = ("overlap_rate", "offroad_rate", "return")
 
@@ -77,6 +78,50 @@ def trend(rollouts, bins: int = 5) -> dict:
     return {"units": int(len(u["version"])), "versions": [lo, hi], "bins": table, "last_vs_first": shifts}
 
 
+def to_json(t: dict) -> dict:
+    return {**t, "last_vs_first": {m: {**asdict(s), "relative_change": s.relative_change}
+                                   for m, s in t["last_vs_first"].items()}}
+
+
+def from_json(d: dict) -> dict:
+    return {**d, "last_vs_first": {m: Shift(v["first"], v["last"], v["difference"], tuple(v["ci"]), v["p"])
+                                   for m, v in d["last_vs_first"].items()}}
+
+
+def run_trend(run_dir: str | Path, bins: int = 5) -> dict | None:
+    """trend() of RUN/rollouts, cached in RUN/trend.json while no archive file is newer; None without rollouts."""
+    run_dir = Path(run_dir)
+    files = archive_files(run_dir / "rollouts") if (run_dir / "rollouts").is_dir() else []
+    if not files:
+        return None
+    cache = run_dir / "trend.json"
+    if cache.exists() and cache.stat().st_mtime >= max(f.stat().st_mtime for f in files):
+        d = json.loads(cache.read_text())
+        if len(d.get("bins", [])) == bins:
+            return from_json(d)
+    try:
+        t = trend(iter_archive(run_dir / "rollouts"), bins)
+    except ValueError:
+        return None
+    cache.write_text(json.dumps(to_json(t), indent=1))
+    return t
+
+
+TREND_PREFACE = ("From each run's MCAP archive (`python -m magnified.rl.trend RUN`): the plans sampled by the last "
+                 "fifth of the policy versions against those of the first fifth, on the run's own training scenes; "
+                 "each scene's group of plans is one unit, Welch t-test (unpaired: the two fifths saw different scenes).")
+
+
+def trend_line(label: str, t: dict) -> str:
+    """One report line: each metric's last bin against its first, with the interval and p."""
+    names = {"overlap_rate": "overlap rate", "offroad_rate": "off-road rate", "return": "mean return"}
+    parts = [f"{names[m]} {s.first:.3f} → {s.last:.3f} ({s.difference:+.3f}, 95 % CI [{s.ci[0]:+.3f}, "
+             f"{s.ci[1]:+.3f}]; p = {s.p:.2g})" for m, s in t["last_vs_first"].items()]
+    lo, hi = t["versions"]
+    return (f"- {label}, {t['units']:,} groups of plans, versions {lo:.0f}..{hi:.0f}: "
+            + ("; ".join(parts) if parts else "too few versions to compare"))
+
+
 def format_trend(t: dict, source: str) -> str:
     lines = [f"sampled cost by policy version, {source}: {t['units']} groups of plans, versions "
              f"{t['versions'][0]:.0f}..{t['versions'][1]:.0f}",
@@ -110,8 +155,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {args.path}: {e}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps({**t, "last_vs_first": {m: {**asdict(s), "relative_change": s.relative_change}
-                                                 for m, s in t["last_vs_first"].items()}}, indent=1))
+        print(json.dumps(to_json(t), indent=1))
     else:
         print(format_trend(t, args.path))
     return 0

@@ -8,7 +8,8 @@ import pytest
 
 from experiments.report import decoding, demo_report, replan_period
 from sim import compare
-from tests.fixtures import EVAL_KEYS, eval_lines, write_eval
+from magnified.rl.trend import run_trend
+from tests.fixtures import EVAL_KEYS, costed_rollout, eval_lines, write_archive, write_eval
 
 
 def test_decoding_reads_the_evaluation_config():
@@ -52,6 +53,8 @@ def test_demo_report_judges_rlft_against_sft_and_the_control(tmp_path):
         _eval(tmp_path / "eval" / "open" / name, ov, off, a, 80)
         if name != "control":
             _eval(tmp_path / "eval" / "closed" / name, ov, off, a, 10)
+    write_archive(tmp_path / "rlft", [costed_rollout(v, g, overlap=(v < 5) == (g % 2 == 0)) for v in range(10)
+                                      for g in range(20)])  # overlap 0.5 throughout: RLFT's samples do not improve
     text = demo_report(tmp_path, elapsed_s=1032.0).read_text()
     assert "median decoding; 400 eval scenes open loop, 400 closed loop re-planning every 1 s" in text
     assert "Total time: 17.2 min" in text and "## Planning, open loop" in text and "## Planning, closed loop" in text
@@ -66,6 +69,10 @@ def test_demo_report_judges_rlft_against_sft_and_the_control(tmp_path):
     sham = next(x for x in text.splitlines() if x.startswith("- the control vs SFT, open loop"))
     assert "**not shown**" in sham and "does not fall with p < 0.05" in sham
     assert any(x.startswith("- RLFT vs SFT, closed loop") for x in text.splitlines())
+    trend = next(x for x in text.splitlines() if x.startswith("- RLFT, 200 groups of plans, versions 0..9"))
+    assert "overlap rate 0.500 → 0.500 (+0.000" in trend and (tmp_path / "rlft" / "trend.json").exists()
+    assert run_trend(tmp_path / "rlft")["units"] == 200 and "- the shuffled-reward control," not in text, \
+        "cached; a run without an archive has no line"
     # what the report says is what `python -m sim.compare` writes and prints
     saved = json.loads((tmp_path / "eval" / "open" / "rlft" / "vs_sft" / "compare.json").read_text())
     assert saved["rates"]["open_loop"]["overlap_rate"]["mcnemar_p"] == pytest.approx(r.mcnemar_p)

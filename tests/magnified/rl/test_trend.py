@@ -1,5 +1,4 @@
 """Sampled cost by policy version, read back from a real MCAP archive."""
-import dataclasses
 import subprocess
 import sys
 
@@ -7,27 +6,11 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from magnified.io.archive import ArchiveWriter, iter_archive
-from magnified.io.rollout import example_rollout
+from magnified.io.archive import iter_archive
 from magnified.rl.trend import trend, units
 
+from tests.fixtures import costed_rollout as plan, write_archive as archive
 from tests.processes import ROOT
-
-
-def plan(version, group, overlap, offroad=False, reward=0.0):
-    r = example_rollout(version * 100 + abs(group), policy_version=version, num_agents=2)
-    counts = np.zeros_like(r.overlap_counts)
-    counts[-1] = int(overlap)
-    rewards = np.zeros_like(r.token_rewards)
-    rewards[-1] = reward
-    return dataclasses.replace(r, group_id=f"v{version}g{group}" if group >= 0 else "", overlap_counts=counts,
-                               offroad=np.full_like(r.offroad, offroad), token_rewards=rewards)
-
-
-def archive(tmp_path, rollouts):
-    with ArchiveWriter(tmp_path, {"rl": {}}, run="trend") as w:
-        w.write(rollouts)
-    return tmp_path / "rollouts"
 
 
 def test_a_group_of_plans_is_one_unit():
