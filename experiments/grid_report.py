@@ -338,8 +338,9 @@ def update_readme(readme: Path, reproduce_root: Path, demo_root: Path, docs: Pat
         block += [x.replace(f"]({docs.name}/", f"]({link}/") for x in sections(body, README_SECTIONS)]
         while block[-1] == "":
             block.pop()
-    rep = reproduce_root / "report.md"
-    if rep.exists():
+    rep, results_json = reproduce_root / "report.md", reproduce_root / "results.json"
+    evaluated = json.loads(results_json.read_text()).get("metrics", {}) if results_json.exists() else {}
+    if rep.exists() and any(evaluated.values()):  # a grid with nothing evaluated yet says nothing
         full += ["## The experiments (`python -m experiments.reproduce`)", ""] + report_body(rep, docs, "reproduce", docs.name)
     block += ["", f"The full reports, with the grid's ablations and controls: [docs/results.md]"
               f"({results.relative_to(readme.parent).as_posix() if results.is_relative_to(readme.parent) else results}).",

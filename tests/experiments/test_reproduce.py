@@ -210,6 +210,11 @@ def test_readme_block_is_rewritten_from_the_reports(tmp_path):
     assert "(results/reproduce_wo_tradeoff.png)" in full and (docs / "reproduce_wo_tradeoff.png").exists()
     reproduce_report.update_readme(readme, rep, demo, docs)
     assert readme.read_text() == text, "regenerating gives the same README"
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    reproduce_report.write_report(empty, [0])  # a grid with nothing evaluated yet
+    reproduce_report.update_readme(readme, empty, demo, docs)
+    assert "## The experiments" not in (tmp_path / "docs" / "results.md").read_text()
 
 
 def test_the_default_cell_is_the_configs_alpha():
