@@ -30,6 +30,7 @@ from sim.scenes.womd import SceneDataset
 
 log = logging.getLogger("learner")
 PROGRESS_FILE = "progress.jsonl"  # RUN/progress.jsonl: one JSON line per training step
+STOP_GRACE_S = 10.0  # after the stop flag, wait at most this long for live actors to leave [s]
 
 
 class NoCheckpoint(SystemExit):
@@ -285,8 +286,11 @@ def main(args, cli_cfg: Config) -> int:
             worker.train(endpoint, archive, writer)
         finally:
             endpoint.publish_status(worker.status(endpoint, stop=True))
-            if not getattr(args, "serial", False):
-                time.sleep(1.0)  # let actors see the stop flag before the session closes
+            if not getattr(args, "serial", False):  # let actors see the stop flag and leave before the session closes
+                time.sleep(1.0)
+                deadline = time.monotonic() + STOP_GRACE_S
+                while endpoint.live_actors() and time.monotonic() < deadline:
+                    time.sleep(0.1)
         log.info("rejected messages: %s; stale rollouts dropped: %d", dict(endpoint.rejected()),
                  worker.staleness.dropped)
     return 0

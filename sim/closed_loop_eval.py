@@ -111,7 +111,7 @@ def run(policy: str, scenes_spec: str | list[str], cfg: Config, video: int = 0,
         progress: bool = True) -> tuple[list[SceneResult], Timing]:
     """Evaluate `policy` on the scenes; returns per-scene results in scene order and the time split."""
     if isinstance(scenes_spec, str) and scenes_spec.startswith(LIVE_HIGHWAY):
-        from sim.eval.highway_live import evaluate_highway  # highway-env costs seconds to import
+        from sim.eval.highway_live import evaluate_highway  # heavy: highway-env takes seconds to import
 
         if cfg.eval.samples > 0:
             raise NotImplementedError("--samples scores log scenes; live highway-env episodes have no fixed log to sample on")

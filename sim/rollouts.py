@@ -112,7 +112,7 @@ def collect_highway_rollouts(planner, reward: Reward, num_episodes: int, *, samp
                              cfg: Config | None = None) -> list[RolloutData]:
     """Closed-loop rollouts on live highway-env episodes (data.highway_env), its own reactive IDM traffic
     around the ego: `num_episodes` fresh clean episodes, `samples_per_scene` live copies of each."""
-    from sim.eval.highway_live import HighwayWorld, record_clean_episodes  # highway-env costs seconds to import
+    from sim.eval.highway_live import HighwayWorld, record_clean_episodes  # heavy: highway-env takes seconds to import
 
     cfg = cfg or planner.cfg
     settings = closed_loop_settings(cfg, seed)
