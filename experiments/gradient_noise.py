@@ -1,7 +1,7 @@
 """How much of a policy gradient is signal? Cosines between the gradients of disjoint sets of rollouts.
 
 `python -m experiments.gradient_noise --init CKPT RUN/rollouts` computes the RLFT policy-gradient term
-(the learner's own loss, `rl.*` from --config/--set) on consecutive chunks of archived rollouts, all at
+(the learner's own loss, `rl.*` from --config/--set, importance weights included) on consecutive chunks of archived rollouts, all at
 the weights of CKPT, then the cosine between the summed gradients of neighbouring sets of 1, 2, 4, ...
 chunks. If each rollout's gradient is a shared direction s plus independent noise of variance
 sigma^2, two sets of B rollouts have cosine B*c / (1 + B*c) with c = |s|^2 / sigma^2; the command
@@ -23,22 +23,17 @@ from magnified.io.archive import iter_archive
 from magnified.policy.loading import load_checkpoint
 from magnified.rl.batch import rollouts_to_batch
 from magnified.rl.diagnostics import grad_cosine
-from magnified.rl.loss import rl_loss
 from magnified.rl.update import RLFTLearner, frozen_copy, reset_value_head
 
 
 def chunk_gradients(learner: RLFTLearner, rollouts: list, chunk: int, pad_id: int, progress=print) -> list:
     """The policy-gradient term's gradient (policy parameters) of each consecutive chunk of `chunk` rollouts."""
-    cfg, out = learner.cfg, []
+    out = []
     for i in range(len(rollouts) // chunk):
         b = rollouts_to_batch(rollouts[i * chunk:(i + 1) * chunk], pad_id)
         shared, ref_logits = learner.reference_pass(b, warming=False)
         logits, values = learner.train_forward(b.images, b.prompt_ids, b.prompt_mask, b.actions, **shared)
-        loss = rl_loss(logits, ref_logits, values, b.actions, b.rewards, b.mask, alpha=cfg.rl.alpha, gamma=cfg.rl.gamma,
-                       value_coef=cfg.rl.value_coef, kl_estimator=cfg.rl.kl_estimator,
-                       behaviour_logprobs=b.behaviour_logprobs, importance_clip=0.0, temperature=cfg.rl.temperature,
-                       baseline=cfg.rl.baseline, advantage_norm=cfg.rl.advantage_norm, group=b.group,
-                       waypoint_ends=b.waypoint_ends, waypoint_ends_valid=b.waypoint_ends_valid)
+        loss = learner.loss(logits, ref_logits, values, b)
         learner.optimizer.zero_grad(set_to_none=True)
         loss.pg_rows.sum().backward()
         out.append([torch.zeros_like(p) if p.grad is None else p.grad.detach().clone() for p in learner.policy_params])

@@ -92,6 +92,16 @@ class RLFTLearner:
                 return kw, None
             return kw, self.reference(batch.images, batch.prompt_ids, batch.prompt_mask, batch.actions, **kw).logits
 
+    def loss(self, logits, ref_logits, values, batch: RLBatch, rows: Rows | None = None) -> RLLoss:
+        """rl_loss on a batch's forward outputs with this learner's rl settings."""
+        cfg = self.cfg
+        return rl_loss(logits, ref_logits, values, batch.actions, batch.rewards, batch.mask,
+                       alpha=cfg.rl.alpha, gamma=cfg.rl.gamma, value_coef=cfg.rl.value_coef,
+                       kl_estimator=cfg.rl.kl_estimator, behaviour_logprobs=batch.behaviour_logprobs,
+                       importance_clip=cfg.rl.importance_clip, temperature=cfg.rl.temperature,
+                       baseline=cfg.rl.baseline, advantage_norm=cfg.rl.advantage_norm, group=batch.group,
+                       waypoint_ends=batch.waypoint_ends, waypoint_ends_valid=batch.waypoint_ends_valid, rows=rows)
+
     def step(self, batch: RLBatch, rows: Rows | None = None) -> dict[str, float]:
         """Train on one batch (rows: it is this rank's share of a data-parallel batch, see rl_loss); returns
         loss terms, grad norm, learning rate, diagnostics and the time split [s]."""
@@ -115,12 +125,7 @@ class RLFTLearner:
                                                 policy_grad=not warming, **shared)
         ref_logits = logits if ref_logits is None else ref_logits
         t2 = time.perf_counter()
-        loss = rl_loss(logits, ref_logits, values, batch.actions, batch.rewards, batch.mask,
-                       alpha=cfg.rl.alpha, gamma=cfg.rl.gamma, value_coef=cfg.rl.value_coef,
-                       kl_estimator=cfg.rl.kl_estimator, behaviour_logprobs=batch.behaviour_logprobs,
-                       importance_clip=cfg.rl.importance_clip, temperature=cfg.rl.temperature,
-                       baseline=cfg.rl.baseline, advantage_norm=cfg.rl.advantage_norm, group=batch.group,
-                       waypoint_ends=batch.waypoint_ends, waypoint_ends_valid=batch.waypoint_ends_valid, rows=rows)
+        loss = self.loss(logits, ref_logits, values, batch, rows)
         t3 = time.perf_counter()
         self.optimizer.zero_grad(set_to_none=True)
         every = cfg.rl.diagnostics_every
