@@ -43,8 +43,15 @@ def actor_pid(rollout) -> int:
 
 def only_child(actors: subprocess.Popen) -> int:
     """The pid of the one actor process a `python -m actors --n 1` started."""
-    wait_for(lambda: len(actor_children(actors)) == 1, 60, "the actor process")
-    return actor_children(actors)[0].pid
+    found: list = []
+
+    def one() -> bool:
+        assert actors.poll() is None, f"the actor launcher exited ({actors.returncode}):\n{actors.output()[-3000:]}"
+        found[:] = actor_children(actors)  # one listing, read once: a second one may differ
+        return len(found) == 1
+
+    wait_for(one, 60, "the actor process")
+    return found[0].pid
 
 
 def archived_pids(run_dir) -> set[int]:
