@@ -90,19 +90,21 @@ def stop_tree(proc: subprocess.Popen) -> None:
 
 
 def distributed_run(config: str, ckpt: Path, scenes: str, n_actors: int, steps: int, warmup: int,
-                    tmp: Path, timeout_s: float) -> dict:
-    """One learner + `n_actors` actor processes over loopback Zenoh until the learner's --max-steps."""
+                    tmp: Path, timeout_s: float, learner_set: tuple = (), learner_env: dict | None = None) -> dict:
+    """One learner + `n_actors` actor processes over loopback Zenoh until the learner's --max-steps
+    (learner_set: its --set overrides; learner_env: its environment, default child_env())."""
 
     port, out = free_port(), tmp / f"rlft_{n_actors}actor"
     out.parent.mkdir(parents=True, exist_ok=True)
     actors_log_path = out.parent / f"actors_{n_actors}.log"
     py = sys.executable
     learner_cmd = [py, "-m", "learner", "--stage", "rlft", "--config", config, *transport_args(port),
-                   "--init", str(ckpt), "--out", str(out), "--max-steps", str(steps)]
+                   "--init", str(ckpt), "--out", str(out), "--max-steps", str(steps),
+                   *(a for kv in learner_set for a in ("--set", kv))]
     actors_cmd = [py, "-m", "actors", "--n", str(n_actors), "--config", config, *transport_args(port),
                   "--scenes", scenes, "--run", out.name]
     started = time.monotonic()
-    learner = subprocess.Popen(learner_cmd, env=child_env(), cwd=ROOT, stdout=subprocess.PIPE,
+    learner = subprocess.Popen(learner_cmd, env=learner_env or child_env(), cwd=ROOT, stdout=subprocess.PIPE,
                                stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
     serving = threading.Event()

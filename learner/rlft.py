@@ -17,6 +17,7 @@ from magnified.rl.diagnostics import VersionCosts
 from magnified.rl.update import RLFTLearner, frozen_copy, reset_value_head
 from magnified.io.archive import ArchiveWriter
 from magnified.io.checkpoint import checkpoint_dir, latest_checkpoint, load_optimizer_state, read_state, save_checkpoint
+from magnified.policy.base import configure_threads, pick_device
 from magnified.policy.loading import load_checkpoint
 from magnified.config import Config, rlft_config, to_dict
 from magnified.io.rollout import RolloutData
@@ -243,6 +244,12 @@ class RLFTWorker:
                 writer.add_scalar(f"by_version/{k}", v, version)
 
 
+def learner_threads(threads: int, serial: bool) -> int:
+    """Set the learner's CPU threads: rl.threads (0: OMP_NUM_THREADS, else every core); the serial learner samples
+    too, so it takes every core (or OMP_NUM_THREADS). Returns the count."""
+    return configure_threads(0, 0 if serial else threads)
+
+
 def main(args, cli_cfg: Config) -> int:
     """`python -m learner --stage rlft`: serve the actors and train."""
     from torch.utils.tensorboard import SummaryWriter
@@ -250,6 +257,8 @@ def main(args, cli_cfg: Config) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s", datefmt="%H:%M:%S")
     out = Path(args.out or "runs/rlft")
+    if pick_device().type == "cpu":
+        learner_threads(cli_cfg.rl.threads, serial=getattr(args, "serial", False))
     torch.manual_seed(cli_cfg.rl.seed)  # the fresh value head's initialisation
     dp = DataParallel.start()
     worker = RLFTWorker(cli_cfg, find_init(getattr(args, "init", None)), out, resuming(bool(args.resume), out),

@@ -172,6 +172,9 @@ class RLConfig(Section):
     queue_size: int = _f(256, "bounded intake queue [rollouts]", ge=1)
     min_actors: int = _f(1, "live actors the learner waits for before its first step", ge=0)
     seed: int = _f(0, "learner seed", ge=0)
+    threads: int = _f(1, "CPU threads of the distributed learner's tensor ops: 1 leaves the other cores to actors on "
+                         "the same machine (oversubscribed OpenMP threads spin); 0 = OMP_NUM_THREADS, else all cores. "
+                         "The serial learner uses all cores", ge=0)
 
     def check(self) -> None:
         if self.advantage_norm == "group" and self.baseline != "group":
