@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     policy = ck.policy
     reference = frozen_copy(policy)
     reset_value_head(policy)
-    learner = RLFTLearner(policy, reference, cfg)
+    learner = RLFTLearner(policy, reference, cfg, tokenizer=ck.tokenizer)
     rollouts = []
     for r in iter_archive(args.archive, strict=True):
         rollouts.append(r)

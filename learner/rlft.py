@@ -105,7 +105,7 @@ class RLFTWorker:
             reset_value_head(policy)
             step, self.version = 0, 0
         reference = load_checkpoint(self.init, device=policy.device).policy
-        self.learner = RLFTLearner(policy, frozen_copy(reference), self.cfg, step=step)
+        self.learner = RLFTLearner(policy, frozen_copy(reference), self.cfg, step=step, tokenizer=self.tokenizer)
         if resume_from is not None and (Path(resume_from) / "optimizer.safetensors").exists():
             load_optimizer_state(resume_from, self.learner.optimizer)
         self.dp = dp  # under torchrun, rank 0's batches are split over every rank's DDP replica

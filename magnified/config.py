@@ -154,6 +154,9 @@ class RLConfig(Section):
     freeze: str = _f("none", "train only the decoder and the value head: none | vision (the ViT is fixed) | encoder "
                              "(the ViT, the prompt encoder and the token table); the reference shares that pass",
                      choices=("none", "vision", "encoder"))
+    pg_tokens: str = _f("all", "tokens the policy gradient acts on: all | integers (not the tokens that start a "
+                               "number's fraction, \".13\": their many near-equal choices hardly move a waypoint and add "
+                               "noise); the KL covers every token", choices=("all", "integers"))
     scene_selection: str = _f("uniform", "scenes the actors sample: uniform | informative (mostly scenes whose "
                                          "sampled plans differ in cost, screened as they are sampled; "
                                          "magnified.rl.selection)", choices=("uniform", "informative"))

@@ -242,6 +242,13 @@ class HFTokenizer:
 Tokenizer = BuiltinTokenizer | HFTokenizer
 
 
+def fraction_tokens(tokenizer) -> np.ndarray:
+    """(V,) bool: the tokens whose text starts with the decimal point, which write a number's fraction (".13");
+    special tokens are not."""
+    special = {tokenizer.pad_id, tokenizer.bos_id, tokenizer.eos_id, getattr(tokenizer, "unk_id", -1)}
+    return np.array([i not in special and tokenizer.decode([i]).startswith(".") for i in range(tokenizer.vocab_size)])
+
+
 def load_tokenizer(directory: str | Path) -> Tokenizer:
     """Read DIR/tokenizer.json (or a tokenizer.json path): built-in or Hugging Face, by its content."""
     path = Path(directory)

@@ -167,6 +167,7 @@ def rl_loss(
     waypoint_ends: torch.Tensor | None = None,
     waypoint_ends_valid: torch.Tensor | None = None,
     rows: Rows | None = None,
+    pg_mask: torch.Tensor | None = None,
 ) -> RLLoss:
     """The loss of docs/design.md.
 
@@ -179,6 +180,7 @@ def rl_loss(
     pi_ref / T, the distributions the actors sample from
     baseline: value (A = Q - V) | group (leave-one-out per waypoint over each group, magnified.rl.advantages;
     needs group (B,), waypoint_ends (B, K), waypoint_ends_valid (B, K)); advantage_norm: batch | none | group
+    pg_mask (B, L) bool: the tokens the policy gradient acts on (default: all); the KL and value terms cover all
     rows: the batch is this rank's equal share of a data-parallel batch: the advantages come from the whole
     batch (whitening and group baselines span it), and the terms' sums over this share, divided by its size
     and averaged over the ranks (as DDP averages gradients), are the whole batch's
@@ -204,7 +206,7 @@ def rl_loss(
     if importance_clip > 0 and behaviour_logprobs is not None:
         weight = torch.exp(logp.detach() - behaviour_logprobs.float()).clamp(max=importance_clip)
 
-    surrogate = weight * logp * adv * maskf  # (B, L)
+    surrogate = weight * logp * adv * (maskf if pg_mask is None else maskf * pg_mask.float())  # (B, L)
     pg = -surrogate.sum() / batch
     kl_tok = kl_to_reference(logits, ref_logits, actions, kl_estimator) * maskf  # (B, L)
     kl = kl_tok.sum() / batch

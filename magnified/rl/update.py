@@ -8,6 +8,7 @@ import torch
 from torch import nn
 
 from magnified.config import Config
+from magnified.inputs.tokenizer import fraction_tokens
 from magnified.rl.loss import Rows
 from magnified.rl.batch import RLBatch, rl_lr
 from magnified.rl.diagnostics import grad_cosine, halves
@@ -66,8 +67,13 @@ class RLFTLearner:
     The first rl.value_warmup_steps steps train the value head only (the policy, still the reference,
     samples the batches); the policy's learning-rate schedule starts after them."""
 
-    def __init__(self, policy, reference, cfg: Config, step: int = 0):
+    def __init__(self, policy, reference, cfg: Config, step: int = 0, tokenizer=None):
         self.policy, self.reference, self.cfg, self.step_count = policy, reference, cfg, step
+        self.pg_skip = None  # (V,) bool: tokens the policy gradient leaves out (rl.pg_tokens)
+        if cfg.rl.pg_tokens == "integers":
+            if tokenizer is None:
+                raise ValueError("rl.pg_tokens = integers needs the tokenizer, to find the fraction tokens")
+            self.pg_skip = torch.from_numpy(fraction_tokens(tokenizer)).to(policy.device)
         if cfg.rl.freeze != "none":
             freeze_part(policy, reference, cfg.rl.freeze)
         head = {id(p) for p in policy.value_head.parameters()}
@@ -100,7 +106,8 @@ class RLFTLearner:
                        kl_estimator=cfg.rl.kl_estimator, behaviour_logprobs=batch.behaviour_logprobs,
                        importance_clip=cfg.rl.importance_clip, temperature=cfg.rl.temperature,
                        baseline=cfg.rl.baseline, advantage_norm=cfg.rl.advantage_norm, group=batch.group,
-                       waypoint_ends=batch.waypoint_ends, waypoint_ends_valid=batch.waypoint_ends_valid, rows=rows)
+                       waypoint_ends=batch.waypoint_ends, waypoint_ends_valid=batch.waypoint_ends_valid, rows=rows,
+                       pg_mask=None if self.pg_skip is None else ~self.pg_skip[batch.actions])
 
     def step(self, batch: RLBatch, rows: Rows | None = None) -> dict[str, float]:
         """Train on one batch (rows: it is this rank's share of a data-parallel batch, see rl_loss); returns

@@ -9,7 +9,8 @@ from hypothesis import strategies as st
 from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
 
 from magnified.config import TokenizerConfig
-from magnified.inputs.tokenizer import (BuiltinTokenizer, HFTokenizer, TokenizerError, build_tokenizer, load_tokenizer)
+from magnified.inputs.tokenizer import (BuiltinTokenizer, HFTokenizer, TokenizerError, build_tokenizer, fraction_tokens,
+                                        load_tokenizer)
 from magnified.inputs.codec import encode_plan
 
 
@@ -85,6 +86,15 @@ def test_builtin_vocabulary_and_tokens_per_waypoint():
     enc = tok.encode("4.87, -0.44 and ")
     assert [tok.decode([i]) for i in enc.ids] == ["4", ".87", ", -0", ".44", " and "]
     assert len(tok.encode("-12.34").ids) == 2
+
+
+def test_fraction_tokens_are_those_after_the_point():
+    tok = BuiltinTokenizer()
+    frac = fraction_tokens(tok)
+    enc = tok.encode("4.87, -0.44 and ")
+    assert [bool(frac[i]) for i in enc.ids] == [False, True, False, True, False]
+    assert not frac[[tok.pad_id, tok.bos_id, tok.eos_id]].any()
+    assert frac.shape == (tok.vocab_size,) and 90 <= frac.sum() < tok.vocab_size // 2
 
 
 def test_builtin_save_load_and_detection(tmp_path):

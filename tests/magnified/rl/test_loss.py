@@ -79,6 +79,24 @@ def test_policy_gradient_sign_and_scale():
     assert logits.grad[0, 0, 0] < 0 < logits.grad[1, 0, 0]
 
 
+def test_pg_mask_leaves_tokens_out_of_the_policy_gradient_only():
+    torch.manual_seed(0)
+    logits, ref = torch.randn(2, 3, 4, requires_grad=True), torch.randn(2, 3, 4)
+    actions = torch.tensor([[0, 1, 2], [3, 2, 1]])
+    rewards, mask = torch.tensor([[0.0, -1.0, 0.0], [0.0, 0.0, -2.0]]), torch.ones(2, 3, dtype=torch.bool)
+    kw = dict(alpha=0.5, value_coef=0.0, baseline="value", advantage_norm="none")
+    full = rl_loss(logits, ref, torch.zeros(2, 3), actions, rewards, mask, **kw)
+    keep = torch.tensor([[True, False, True], [False, True, True]])
+    part = rl_loss(logits, ref, torch.zeros(2, 3), actions, rewards, mask, pg_mask=keep, **kw)
+    logp = torch.log_softmax(logits, -1).gather(-1, actions[..., None])[..., 0]
+    returns = torch.tensor([[-1.0, -1.0, 0.0], [-2.0, -2.0, -2.0]])  # rewards to go, gamma 1
+    assert part.pg.item() == pytest.approx(-(logp * returns * keep).sum().item() / 2, abs=1e-5)
+    assert part.pg.item() != pytest.approx(full.pg.item(), abs=1e-3)
+    assert part.kl.item() == full.kl.item()
+    none = rl_loss(logits, ref, torch.zeros(2, 3), actions, rewards, mask, pg_mask=torch.zeros_like(keep), **kw)
+    assert none.pg.item() == 0.0
+
+
 def test_truncated_importance_weights():
     logits = torch.zeros(1, 2, 2)
     actions = torch.tensor([[0, 0]])

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from magnified.config import load_config
-from magnified.inputs.tokenizer import build_tokenizer
+from magnified.inputs.tokenizer import build_tokenizer, fraction_tokens
 from magnified.io.rollout import RolloutData
 from magnified.policy.registry import build_policy
 from magnified.rl.batch import rollouts_to_batch
@@ -26,7 +26,7 @@ def fresh(cfg, tok, seed=0, **rl):
     policy = build_policy(cfg, tok, device="cpu")
     reset_value_head(policy)
     cfg = dataclasses.replace(cfg, rl=dataclasses.replace(cfg.rl, **rl))
-    return RLFTLearner(policy, frozen_copy(policy), cfg)
+    return RLFTLearner(policy, frozen_copy(policy), cfg, tokenizer=tok)
 
 
 def batch(tok, groups=(0, 0, 1, 1, 2, 2), seed=0):
@@ -45,6 +45,22 @@ def batch(tok, groups=(0, 0, 1, 1, 2, 2), seed=0):
             token_rewards=rewards, waypoints=np.zeros((1, 2)), overlap_counts=np.zeros(1), offroad=np.zeros(1),
             parse_ok=True, group_id=f"a:0:{g}"))
     return rollouts_to_batch(rollouts, tok.pad_id)
+
+
+def test_pg_tokens_integers_leaves_the_fraction_tokens_out(tiny):
+    cfg, tok = tiny
+    b = batch(tok)
+    frac = torch.from_numpy(fraction_tokens(tok))
+    b.actions[:] = torch.nonzero(frac)[0, 0]  # every action writes a fraction
+    everything, integers = fresh(cfg, tok, baseline="value"), fresh(cfg, tok, baseline="value", pg_tokens="integers")
+    pg = []
+    for learner in (everything, integers):
+        shared, ref = learner.reference_pass(b, warming=False)
+        logits, values = learner.train_forward(b.images, b.prompt_ids, b.prompt_mask, b.actions, **shared)
+        pg.append(learner.loss(logits, ref, values, b).pg.item())
+    assert pg[0] != 0.0 and pg[1] == 0.0
+    with pytest.raises(ValueError, match="needs the tokenizer"):
+        RLFTLearner(integers.policy, integers.reference, integers.cfg)
 
 
 def gradients_of_one_step(learner, b):
