@@ -22,6 +22,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from magnified.inputs.tokenizer import special_ids
+
 # A masked logit: exp underflows to exactly 0 in float32 and bfloat16, yet differences of two masked
 # log-probs stay finite (no 0 * inf = nan in a full-vocabulary KL).
 MASKED_LOGIT = -1e9
@@ -185,7 +187,7 @@ class PlanGrammar:
     @classmethod
     def from_tokenizer(cls, tokenizer: Any, num_waypoints: int, decimals: int = 2,
                        max_step_m: float = 0.0) -> "PlanGrammar":
-        special = {tokenizer.pad_id, tokenizer.bos_id, tokenizer.eos_id, getattr(tokenizer, "unk_id", -1)}
+        special = special_ids(tokenizer)
         texts = [None if i in special else tokenizer.decode([i]) for i in range(tokenizer.vocab_size)]
         return cls(texts, tokenizer.eos_id, num_waypoints, decimals, max_step_m)
 

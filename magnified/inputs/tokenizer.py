@@ -242,10 +242,15 @@ class HFTokenizer:
 Tokenizer = BuiltinTokenizer | HFTokenizer
 
 
+def special_ids(tokenizer) -> set[int]:
+    """The ids of padding, BOS, EOS and (where there is one) the unknown token: they write no text."""
+    return {tokenizer.pad_id, tokenizer.bos_id, tokenizer.eos_id, getattr(tokenizer, "unk_id", -1)}
+
+
 def fraction_tokens(tokenizer) -> np.ndarray:
     """(V,) bool: the tokens whose text starts with the decimal point, which write a number's fraction (".13");
     special tokens are not."""
-    special = {tokenizer.pad_id, tokenizer.bos_id, tokenizer.eos_id, getattr(tokenizer, "unk_id", -1)}
+    special = special_ids(tokenizer)
     return np.array([i not in special and tokenizer.decode([i]).startswith(".") for i in range(tokenizer.vocab_size)])
 
 
