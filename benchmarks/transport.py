@@ -21,7 +21,8 @@ sys.path.insert(0, str(ROOT))
 import zenoh  # noqa: E402
 
 from magnified.config import TransportConfig  # noqa: E402
-from magnified.io.rollout import RolloutLimits, decode_rollouts, encode_rollouts, example_rollout  # noqa: E402
+from magnified.io.rollout import RolloutLimits, decode_rollouts, encode_rollouts  # noqa: E402
+from magnified.io.rollout_example import example_rollout
 from magnified.transport.endpoints import ActorEndpoint, LearnerEndpoint  # noqa: E402
 from magnified.transport.session import open_session
 from magnified.config import load_config

@@ -157,6 +157,13 @@ class RLConfig(Section):
     pg_tokens: str = _f("all", "tokens the policy gradient acts on: all | integers (not the tokens that start a "
                                "number's fraction, \".13\": their many near-equal choices hardly move a waypoint and add "
                                "noise); the KL covers every token", choices=("all", "integers"))
+    counterfactual: float = _f(0.0, "weight of the expected policy gradient over each waypoint's integer tokens: "
+                                    "the actors score every integer value within counterfactual_radius of the "
+                                    "sampled one (the rest of the plan kept), and the learner adds sum_v pi(v) "
+                                    "(dr_v - mean) at those tokens to the sampled gradient (magnified.rl.alternatives); "
+                                    "0 = off (actors send no alternatives)", ge=0)
+    counterfactual_radius: float = _f(4.0, "rl.counterfactual: the alternatives' distance from the sampled value [m]",
+                                      gt=0)
     scene_selection: str = _f("uniform", "scenes the actors sample: uniform | informative (mostly scenes whose "
                                          "sampled plans differ in cost, screened as they are sampled; "
                                          "magnified.rl.selection)", choices=("uniform", "informative"))

@@ -274,7 +274,7 @@ def eval_lines(overlap, offroad=None, ade=None, closed=True, **kw):
 
 def costed_rollout(version: int, group: int, overlap: bool, offroad: bool = False, reward: float = 0.0):
     """A rollout of policy `version` in group `group` (< 0: no group id) whose last waypoint overlaps or not."""
-    from magnified.io.rollout import example_rollout
+    from magnified.io.rollout_example import example_rollout
 
     r = example_rollout(version * 100 + abs(group), policy_version=version, num_agents=2)
     counts = np.zeros_like(r.overlap_counts)

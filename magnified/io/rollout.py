@@ -15,8 +15,9 @@ import numpy as np
 from magnified.io.protos import load_messages
 from magnified.errors import MagnifiedError
 
-SCHEMA_VERSION = 3  # 2 added group_id and waypoint_token_ends; 3 the closed-loop fields (mode ... executed_xy)
-READABLE_VERSIONS = (1, 2, 3)  # what the decoder accepts: old archives still read
+SCHEMA_VERSION = 4  # 2 added group_id and waypoint_token_ends; 3 the closed-loop fields (mode ... executed_xy);
+# 4 the counterfactual integer tokens (alt_positions, alt_token_ids, alt_reward_deltas)
+READABLE_VERSIONS = (1, 2, 3, 4)  # what the decoder accepts: old archives still read
 MODES = ("", "closed_loop")  # a rollout's mode: "" is open loop
 PROTO_PATH = Path(__file__).resolve().parent / "protos" / "rollout.proto"
 
@@ -29,6 +30,7 @@ _MAX_NAME_CHARS = 256  # run, actor_id, scene_id, reward-term names
 _MAX_STATUS_CHARS = 4096  # parse_status
 _MAX_EXECUTED_STEPS = 10_000  # executed_xy rows (a drive's horizon is far shorter)
 _MAX_REWARD_TERMS = 64
+_MAX_ALTERNATIVES = 64  # per output token
 
 
 def messages() -> dict[str, type]:
@@ -81,6 +83,8 @@ class RolloutData:
     (end[k-1], end[k]] (empty when unknown, schema 1).
     Closed loop (schema 3): mode "closed_loop", the drive's episode_id, the plan's replan_index and
     executed_xy (N, 2) float32 [m], the path driven on it at 10 Hz (same frame); open loop: "", "", 0, (0, 2).
+    Schema 4: alt_positions, alt_token_ids (M,) int32 and alt_reward_deltas (M,) float32, the plan's reward change
+    had alt_token_ids[m] been written at output position alt_positions[m] (magnified.rl.alternatives; M = 0 off).
     """
 
     run: str
@@ -109,11 +113,15 @@ class RolloutData:
     episode_id: str = ""
     replan_index: int = 0
     executed_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
+    alt_positions: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    alt_token_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    alt_reward_deltas: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
 
     _DTYPES = {"raster": np.uint8, "prompt_ids": np.int32, "output_ids": np.int32, "sample_logprobs": np.float32,
                "token_rewards": np.float32, "waypoints": np.float32, "overlap_counts": np.int32, "offroad": bool,
                "ego_box": np.float32, "agent_boxes": np.float32, "waypoint_token_ends": np.int32,
-               "executed_xy": np.float32}
+               "executed_xy": np.float32, "alt_positions": np.int32, "alt_token_ids": np.int32,
+               "alt_reward_deltas": np.float32}
 
     def __post_init__(self) -> None:
         for name, dtype in self._DTYPES.items():
@@ -136,7 +144,9 @@ class RolloutData:
         k = self.waypoints.shape[0] if self.waypoints.ndim == 2 else -1
         expected = {"raster": (None, None, 3), "prompt_ids": (None,), "output_ids": (None,),
                     "sample_logprobs": (t,), "token_rewards": (t,), "waypoints": (None, 2), "overlap_counts": (k,),
-                    "offroad": (k,), "ego_box": (5,), "agent_boxes": (None, 5), "executed_xy": (None, 2)}
+                    "offroad": (k,), "ego_box": (5,), "agent_boxes": (None, 5), "executed_xy": (None, 2),
+                    "alt_positions": (None,), "alt_token_ids": self.alt_positions.shape,
+                    "alt_reward_deltas": self.alt_positions.shape}
         for name, shape in expected.items():
             got = getattr(self, name).shape
             if len(got) != len(shape) or any(s is not None and s != g for s, g in zip(shape, got)):
@@ -148,6 +158,8 @@ class RolloutData:
             raise ValueError(f"RolloutData.waypoint_token_ends has shape {ends.shape}, expected (0,) or ({k},)")
         if ends.size and (ends.min() < 0 or ends.max() >= t or np.any(np.diff(ends) <= 0)):
             raise ValueError("RolloutData.waypoint_token_ends must rise strictly within the output tokens")
+        if self.alt_positions.size and (self.alt_positions.min() < 0 or self.alt_positions.max() >= t):
+            raise ValueError("RolloutData.alt_positions must lie within the output tokens")
         if self.mode not in MODES:
             raise ValueError(f"RolloutData.mode is {self.mode!r}, expected one of {MODES}")
 
@@ -178,7 +190,9 @@ class RolloutData:
             num_agents=self.agent_boxes.shape[0], group_id=self.group_id,
             waypoint_token_ends=_le(self.waypoint_token_ends, "<i4"), mode=self.mode, episode_id=self.episode_id,
             replan_index=int(self.replan_index), executed_xy=_le(self.executed_xy, "<f4"),
-            num_executed=self.executed_xy.shape[0])
+            num_executed=self.executed_xy.shape[0], alt_positions=_le(self.alt_positions, "<i4"),
+            alt_token_ids=_le(self.alt_token_ids, "<i4"), alt_reward_deltas=_le(self.alt_reward_deltas, "<f4"),
+            num_alternatives=self.alt_positions.shape[0])
         msg.reward_terms.update(self.reward_terms)
         return msg
 
@@ -324,6 +338,8 @@ def _from_proto(m, limits: RolloutLimits) -> RolloutData:
     _check(m.num_waypoints <= limits.max_waypoints, "oversized", f"num_waypoints {m.num_waypoints} beyond limit")
     _check(m.num_agents <= limits.max_agents, "oversized", f"num_agents {m.num_agents} beyond limit")
     _check(m.num_executed <= _MAX_EXECUTED_STEPS, "oversized", f"num_executed {m.num_executed} beyond limit")
+    _check(m.num_alternatives <= _MAX_ALTERNATIVES * limits.max_output_tokens, "oversized",
+           f"num_alternatives {m.num_alternatives} beyond limit")
     _check(m.mode in MODES, "decode", f"mode {m.mode!r}, expected one of {MODES}")
     _check(len(m.reward_terms) <= _MAX_REWARD_TERMS, "oversized", "too many reward terms")
     _check(all(len(k) <= _MAX_NAME_CHARS for k in m.reward_terms), "oversized", "reward term name too long")
@@ -344,14 +360,19 @@ def _from_proto(m, limits: RolloutLimits) -> RolloutData:
     _check(ends.size == 0 or (ends.min() >= 0 and ends.max() < t and bool(np.all(np.diff(ends) > 0))),
            "length_mismatch", "waypoint_token_ends do not rise strictly within the output tokens")
     executed_xy = _array(m.executed_xy, "<f4", "executed_xy", 2 * m.num_executed).reshape(m.num_executed, 2)
+    alt_positions = _array(m.alt_positions, "<i4", "alt_positions", m.num_alternatives)
+    alt_token_ids = _array(m.alt_token_ids, "<i4", "alt_token_ids", m.num_alternatives)
+    alt_reward_deltas = _array(m.alt_reward_deltas, "<f4", "alt_reward_deltas", m.num_alternatives)
+    _check(alt_positions.size == 0 or (alt_positions.min() >= 0 and alt_positions.max() < t), "length_mismatch",
+           "alt_positions outside the output tokens")
     # Values.
     if limits.vocab_size is not None:
-        for name, ids in (("prompt_ids", prompt_ids), ("output_ids", output_ids)):
+        for name, ids in (("prompt_ids", prompt_ids), ("output_ids", output_ids), ("alt_token_ids", alt_token_ids)):
             _check(ids.size == 0 or (ids.min() >= 0 and ids.max() < limits.vocab_size), "token_out_of_vocab",
                    f"{name} outside [0, {limits.vocab_size})")
     for name, values in (("sample_logprobs", sample_logprobs), ("token_rewards", token_rewards),
                          ("waypoints", waypoints), ("ego_box", ego_box), ("agent_boxes", agent_boxes),
-                         ("executed_xy", executed_xy)):
+                         ("executed_xy", executed_xy), ("alt_reward_deltas", alt_reward_deltas)):
         _check(bool(np.isfinite(values).all()), "nonfinite", f"{name} holds NaN or inf")
     _check(all(math.isfinite(v) for v in m.reward_terms.values()), "nonfinite", "reward_terms hold NaN or inf")
     raster = decode_png(m.raster_png, m.raster_height, m.raster_width)  # the costliest check goes last
@@ -362,38 +383,5 @@ def _from_proto(m, limits: RolloutLimits) -> RolloutData:
         overlap_counts=overlap_counts, offroad=offroad, parse_ok=m.parse_ok, parse_status=m.parse_status,
         ego_box=ego_box, agent_boxes=agent_boxes, reward_terms=dict(m.reward_terms),
         created_unix_ns=m.created_unix_ns, group_id=m.group_id, waypoint_token_ends=ends, mode=m.mode,
-        episode_id=m.episode_id, replan_index=m.replan_index, executed_xy=executed_xy)
-
-
-def example_rollout(seed: int = 0, *, run: str = "test", actor_id: str = "actor-0", policy_version: int = 0,
-                    num_tokens: int = 60, num_waypoints: int = 16, num_agents: int = 4, raster_px: int = 128,
-                    prompt_tokens: int = 200, vocab_size: int = 512) -> RolloutData:
-    """A valid rollout with plausible contents (a drawn raster, a straight plan), for tests and benchmarks."""
-    rng = np.random.default_rng(seed)
-    raster = np.zeros((raster_px, raster_px, 3), np.uint8)
-    for _ in range(6):  # lane-like lines in R, a trail in G, boxes in B
-        p, q = rng.integers(0, raster_px, 2), rng.integers(0, raster_px, 2)
-        cv2.line(raster, (int(p[0]), int(p[1])), (int(q[0]), int(q[1])), (255, 0, 0), 1)
-    c = raster_px // 2
-    cv2.line(raster, (c, c), (c, min(raster_px - 1, c + raster_px // 8)), (0, 255, 0), 2)
-    agent_boxes = np.column_stack([rng.uniform(-30, 30, (num_agents, 2)), np.full(num_agents, 4.5),
-                                   np.full(num_agents, 2.0), rng.uniform(-np.pi, np.pi, num_agents)])
-    for x, y, *_ in agent_boxes:
-        u, v = int(c - y * 2), int(c - x * 2)
-        cv2.rectangle(raster, (u - 2, v - 4), (u + 2, v + 4), (0, 0, 255), -1)
-    speed = rng.uniform(2.0, 15.0)  # [m/s]
-    t = np.arange(1, num_waypoints + 1) / 2.0  # 2 Hz [s]
-    waypoints = np.column_stack([speed * t, rng.normal(0, 0.2, num_waypoints)])
-    overlap = rng.integers(0, 2, num_waypoints) * (rng.random(num_waypoints) < 0.1)
-    offroad = rng.random(num_waypoints) < 0.05
-    rewards = np.zeros(num_tokens, np.float32)
-    ends = np.linspace(3, num_tokens - 1, num_waypoints).astype(int)
-    rewards[ends] = -(0.5 * overlap + 0.5 * offroad)
-    return RolloutData(
-        run=run, actor_id=actor_id, policy_version=policy_version, scene_id=f"scene-{seed}", time_index=10,
-        seed=seed, raster=raster, prompt_ids=rng.integers(0, vocab_size, prompt_tokens),
-        output_ids=rng.integers(0, vocab_size, num_tokens), sample_logprobs=-rng.exponential(0.5, num_tokens),
-        token_rewards=rewards, waypoints=waypoints, overlap_counts=overlap, offroad=offroad, parse_ok=True,
-        ego_box=[0.0, 0.0, 4.8, 2.0, 0.0], agent_boxes=agent_boxes,
-        reward_terms={"overlap": float(-0.5 * overlap.sum()), "offroad": float(-0.5 * offroad.sum())},
-        group_id=f"{actor_id}:{seed // 4}", waypoint_token_ends=ends if np.all(np.diff(ends) > 0) else np.zeros(0))
+        episode_id=m.episode_id, replan_index=m.replan_index, executed_xy=executed_xy, alt_positions=alt_positions,
+        alt_token_ids=alt_token_ids, alt_reward_deltas=alt_reward_deltas)

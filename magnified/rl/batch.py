@@ -21,6 +21,8 @@ class RLBatch:
     policy_versions (B,) int64
     group (B,) int64: rows sampled for one scene share it (a row without a group id is a group of its own)
     waypoint_ends (B, K) int64 and waypoint_ends_valid (B, K) bool: the token of each waypoint's reward
+    alt_positions, alt_token_ids (B, M) int64, alt_reward_deltas (B, M) float32, alt_valid (B, M) bool: each row's
+    counterfactual integer tokens (RolloutData.alt_*), right-padded
     """
 
     images: torch.Tensor
@@ -34,6 +36,10 @@ class RLBatch:
     group: torch.Tensor
     waypoint_ends: torch.Tensor
     waypoint_ends_valid: torch.Tensor
+    alt_positions: torch.Tensor
+    alt_token_ids: torch.Tensor
+    alt_reward_deltas: torch.Tensor
+    alt_valid: torch.Tensor
 
     def to(self, device) -> "RLBatch":
         return RLBatch(**{k: v.to(device) for k, v in self.__dict__.items()})
@@ -60,6 +66,13 @@ def rollouts_to_batch(rollouts: list[RolloutData], pad_id: int) -> RLBatch:
     ends, ends_ok = np.zeros((b, k), np.int64), np.zeros((b, k), bool)
     for i, r in enumerate(rollouts):
         ends[i, :len(r.waypoint_token_ends)], ends_ok[i, :len(r.waypoint_token_ends)] = r.waypoint_token_ends, True
+    m = max([len(r.alt_positions) for r in rollouts] + [1])
+    alt_pos, alt_ids = np.zeros((b, m), np.int64), np.zeros((b, m), np.int64)
+    alt_delta, alt_ok = np.zeros((b, m), np.float32), np.zeros((b, m), bool)
+    for i, r in enumerate(rollouts):
+        n = len(r.alt_positions)
+        alt_pos[i, :n], alt_ids[i, :n], alt_delta[i, :n] = r.alt_positions, r.alt_token_ids, r.alt_reward_deltas
+        alt_ok[i, :n] = True
     names: dict[str, int] = {}
     group = np.array([names.setdefault(r.group_id or f"row {i}", len(names)) for i, r in enumerate(rollouts)])
     images = np.stack([r.raster for r in rollouts])
@@ -69,7 +82,9 @@ def rollouts_to_batch(rollouts: list[RolloutData], pad_id: int) -> RLBatch:
         behaviour_logprobs=torch.from_numpy(blogp),
         policy_versions=torch.tensor([r.policy_version for r in rollouts], dtype=torch.int64),
         group=torch.from_numpy(group.astype(np.int64)), waypoint_ends=torch.from_numpy(ends),
-        waypoint_ends_valid=torch.from_numpy(ends_ok),
+        waypoint_ends_valid=torch.from_numpy(ends_ok), alt_positions=torch.from_numpy(alt_pos),
+        alt_token_ids=torch.from_numpy(alt_ids), alt_reward_deltas=torch.from_numpy(alt_delta),
+        alt_valid=torch.from_numpy(alt_ok),
     )
 
 
@@ -82,7 +97,9 @@ def rl_lr(step: int, cfg: Config) -> float:
 def shuffle_rewards(rollouts: list[RolloutData], rng: np.random.Generator) -> list[RolloutData]:
     """The shuffled-reward control (reward.shuffle): plan i trains on plan perm[i]'s token rewards, re-cut to its
     own length. A longer source's tail is summed onto the last token, so every plan's total reward is kept and
-    the batch's rewards keep their scale; only the link between a plan and its reward is broken."""
+    the batch's rewards keep their scale; only the link between a plan and its reward is broken. A plan's
+    counterfactual reward changes are permuted among its own alternatives, which breaks their link to the tokens
+    the same way."""
     perm = rng.permutation(len(rollouts))
     out = []
     for r, j in zip(rollouts, perm):
@@ -92,5 +109,5 @@ def shuffle_rewards(rollouts: list[RolloutData], rng: np.random.Generator) -> li
         rewards[:m] = src[:m]
         if len(src) > n and n > 0:
             rewards[-1] += src[n:].sum()
-        out.append(dataclasses.replace(r, token_rewards=rewards))
+        out.append(dataclasses.replace(r, token_rewards=rewards, alt_reward_deltas=rng.permutation(r.alt_reward_deltas)))
     return out

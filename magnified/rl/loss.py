@@ -146,6 +146,33 @@ def advantages(returns: torch.Tensor, values: torch.Tensor, mask: torch.Tensor, 
     return adv_raw, adv
 
 
+def advantage_scale(adv_raw: torch.Tensor, mask: torch.Tensor, advantage_norm: str, eps: float = 1e-8) -> torch.Tensor:
+    """The divisor the policy gradient's advantages get (normalise's std over the batch; 1 without whitening),
+    which the counterfactual term shares so both stay in one unit (group normalisation: the batch's std too)."""
+    if advantage_norm == "none":
+        return torch.ones((), device=adv_raw.device)
+    n = mask.sum().clamp(min=1)
+    mean = (adv_raw * mask).sum() / n
+    return torch.sqrt((((adv_raw - mean) * mask) ** 2).sum() / n + eps)
+
+
+def counterfactual_rows(logp_all: torch.Tensor, positions: torch.Tensor, token_ids: torch.Tensor,
+                        deltas: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """(B,) each row's sum over its alternatives' positions t of sum_v pi(v | s_t) (dr_v - b_t), b_t the
+    pi-weighted mean of dr over t's alternatives (detached): the expected policy gradient's surrogate over those
+    tokens' values, in closed form. logp_all (B, L, V) log pi at the sampling temperature; positions, token_ids
+    (B, M) int64, deltas (B, M) reward changes, valid (B, M) bool (magnified.rl.alternatives)."""
+    b, l, v = logp_all.shape
+    flat = (positions.clamp(0, l - 1) * v + token_ids.clamp(0, v - 1))  # (B, M)
+    p = logp_all.reshape(b, l * v).gather(1, flat).exp() * valid  # (B, M)
+    with torch.no_grad():
+        where = positions.clamp(0, l - 1)
+        mass = torch.zeros(b, l, device=p.device).scatter_add(1, where, p)  # (B, L)
+        weighted = torch.zeros(b, l, device=p.device).scatter_add(1, where, p * deltas)  # (B, L)
+        base = (weighted / mass.clamp(min=1e-12)).gather(1, where)  # (B, M)
+    return (p * (deltas - base) * valid).sum(-1)
+
+
 def rl_loss(
     logits: torch.Tensor,
     ref_logits: torch.Tensor,
@@ -168,6 +195,8 @@ def rl_loss(
     waypoint_ends_valid: torch.Tensor | None = None,
     rows: Rows | None = None,
     pg_mask: torch.Tensor | None = None,
+    counterfactual: float = 0.0,
+    alternatives: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
 ) -> RLLoss:
     """The loss of docs/design.md.
 
@@ -181,6 +210,8 @@ def rl_loss(
     baseline: value (A = Q - V) | group (leave-one-out per waypoint over each group, magnified.rl.advantages;
     needs group (B,), waypoint_ends (B, K), waypoint_ends_valid (B, K)); advantage_norm: batch | none | group
     pg_mask (B, L) bool: the tokens the policy gradient acts on (default: all); the KL and value terms cover all
+    counterfactual: weight of the closed-form expected policy gradient over the alternatives (positions, token
+    ids, reward deltas, valid; each (B, M)), divided by the advantages' scale and added to the policy gradient
     rows: the batch is this rank's equal share of a data-parallel batch: the advantages come from the whole
     batch (whitening and group baselines span it), and the terms' sums over this share, divided by its size
     and averaged over the ranks (as DDP averages gradients), are the whole batch's
@@ -197,17 +228,23 @@ def rl_loss(
     if rows is None:
         adv_raw, adv = advantages(returns, values.detach().float(), mask, group, waypoint_ends, waypoint_ends_valid,
                                   baseline=baseline, advantage_norm=advantage_norm)  # (B, L), (B, L)
+        scale = advantage_scale(adv_raw, maskf, advantage_norm)
     else:  # whitening and group baselines span the whole batch: computed on it, then cut to this rank's rows
         whole = [rows.whole(x) for x in (returns, values.detach().float(), mask, group, waypoint_ends,
                                          waypoint_ends_valid)]
-        adv_raw, adv = (rows.mine(x) for x in advantages(*whole, baseline=baseline, advantage_norm=advantage_norm))
+        whole_raw, whole_adv = advantages(*whole, baseline=baseline, advantage_norm=advantage_norm)
+        scale = advantage_scale(whole_raw, whole[2].float(), advantage_norm)
+        adv_raw, adv = rows.mine(whole_raw), rows.mine(whole_adv)
 
     weight = torch.ones_like(logp)
     if importance_clip > 0 and behaviour_logprobs is not None:
         weight = torch.exp(logp.detach() - behaviour_logprobs.float()).clamp(max=importance_clip)
 
     surrogate = weight * logp * adv * (maskf if pg_mask is None else maskf * pg_mask.float())  # (B, L)
-    pg = -surrogate.sum() / batch
+    pg_rows = -surrogate.sum(-1) / batch  # (B,)
+    if counterfactual > 0 and alternatives is not None:
+        pg_rows = pg_rows - counterfactual * counterfactual_rows(logp_all, *alternatives) / scale / batch
+    pg = pg_rows.sum()
     kl_tok = kl_to_reference(logits, ref_logits, actions, kl_estimator) * maskf  # (B, L)
     kl = kl_tok.sum() / batch
     value = (((values.float() - returns) ** 2) * maskf).sum() / batch
@@ -225,5 +262,5 @@ def rl_loss(
         mean_advantage_raw=((adv_raw.sum() / n)).detach(),
         importance_weight_mean=((weight * maskf).sum() / n).detach(),
         informative_groups=informative_fraction(returns[:, 0], group) if group is not None else 0.0,
-        pg_rows=-surrogate.sum(-1) / batch, penalty=penalty,
+        pg_rows=pg_rows, penalty=penalty,
     )

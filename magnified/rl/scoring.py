@@ -8,6 +8,7 @@ import numpy as np
 from magnified.config import Config
 from magnified.metrics.planning import PlanCosts, score_plans
 from magnified.policy.base import PlanResult
+from magnified.rl.alternatives import Alternatives, IntegerTokens, alternatives
 from magnified.rl.rewards import Reward, waypoint_costs
 from magnified.io.rollout import RolloutData
 from magnified.types.scene import Scene
@@ -66,8 +67,9 @@ def boxes_at_t0(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
 
 
 def to_rollout(scene: Scene, plan: PlanResult, scored: ScoredPlan, *, run: str, actor_id: str,
-               policy_version: int, seed: int, group_id: str = "") -> RolloutData:
-    """The self-contained Rollout record of one scored plan (scene in the ego frame at t0)."""
+               policy_version: int, seed: int, group_id: str = "", alts: Alternatives | None = None) -> RolloutData:
+    """The self-contained Rollout record of one scored plan (scene in the ego frame at t0), with its
+    counterfactual integer tokens when given."""
     ego, agents = boxes_at_t0(scene)
     k = plan.num_parsed
     ends = np.asarray(plan.alignment.waypoint_token[:k], np.int64)
@@ -80,6 +82,8 @@ def to_rollout(scene: Scene, plan: PlanResult, scored: ScoredPlan, *, run: str, 
         waypoints=plan.xy[:k], overlap_counts=scored.overlap, offroad=scored.offroad, parse_ok=plan.parse_ok,
         parse_status=plan.decoded.status, ego_box=ego, agent_boxes=agents, reward_terms=scored.terms,
         group_id=group_id, waypoint_token_ends=ends,
+        **({} if alts is None else dict(alt_positions=alts.positions, alt_token_ids=alts.token_ids,
+                                         alt_reward_deltas=alts.reward_deltas)),
     )
 
 
@@ -91,12 +95,19 @@ def collect_rollouts(planner, reward: Reward, scenes: list[Scene], *, samples_pe
     The one sampling-and-scoring path, shared by the actor processes and the learner's serial mode.
     Scenes may be in any frame; each is moved to its SDC's ego frame at t0 first. The plans of one scene
     share the group id "<actor_id>:<batch_index>:<scene's position>" (the caller counts its batches).
+    With rl.counterfactual > 0 each rollout carries its counterfactual integer tokens (magnified.rl.alternatives).
     """
     scenes = [with_route(s).in_ego_frame() for s in scenes]
     plans = planner.plan(scenes, greedy=False, temperature=planner.cfg.rl.temperature, generator=generator,
                          samples=samples_per_scene)  # each scene encoded once for its group
     egos = [s for s in scenes for _ in range(samples_per_scene)]
-    return [to_rollout(s, p, score_plan(s, p, planner.cfg, reward), run=run, actor_id=actor_id,
-                       policy_version=policy_version, seed=seed,
-                       group_id=f"{actor_id}:{batch_index}:{i // samples_per_scene}")
-            for i, (s, p) in enumerate(zip(egos, plans))]
+    cfg = planner.cfg
+    table = IntegerTokens(planner.tokenizer) if cfg.rl.counterfactual > 0 else None
+    out = []
+    for i, (s, p) in enumerate(zip(egos, plans)):
+        scored = score_plan(s, p, cfg, reward)
+        alts = None if table is None else alternatives(s, p, scored.costs, reward, table, steps_per_waypoint(cfg),
+                                                       cfg.rl.counterfactual_radius)
+        out.append(to_rollout(s, p, scored, run=run, actor_id=actor_id, policy_version=policy_version, seed=seed,
+                              group_id=f"{actor_id}:{batch_index}:{i // samples_per_scene}", alts=alts))
+    return out

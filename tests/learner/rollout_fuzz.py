@@ -21,7 +21,8 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from magnified.io.rollout import RolloutLimits, decode_from_key, encode_png, example_rollout, messages  # noqa: E402
+from magnified.io.rollout import RolloutLimits, decode_from_key, encode_png, messages  # noqa: E402
+from magnified.io.rollout_example import example_rollout
 from tests.fuzzing import for_each_example  # noqa: E402
 
 FUZZ_ACTOR = "fuzz-0"
@@ -91,7 +92,7 @@ def _truncated(m, rng, t):
 
 
 def _wrong_schema(m, rng, t):
-    m.schema_version = int(rng.choice([0, 4, 5, 255, 2**32 - 1]))  # none of READABLE_VERSIONS (1, 2, 3)
+    m.schema_version = int(rng.choice([0, 5, 6, 255, 2**32 - 1]))  # none of READABLE_VERSIONS (1, 2, 3, 4)
     return m.SerializeToString(), "schema_version"
 
 

@@ -130,9 +130,19 @@ def test_the_group_baseline_learns_and_its_shuffled_control_does_not(setup, tmp_
     assert shuffled > 0.95 * before
 
 
-def test_no_reward_with_the_group_baseline_leaves_the_policy_bit_identical(setup, tmp_path_factory):
+def test_the_counterfactual_term_learns_and_its_shuffled_control_does_not(setup, tmp_path_factory):
+    before = setup[-1]
+    _, _, learned = serial_rlft(setup, tmp_path_factory, "rl.baseline=group", "rl.counterfactual=1")
+    _, _, shuffled = serial_rlft(setup, tmp_path_factory, "rl.baseline=group", "rl.counterfactual=1",
+                                 "reward.shuffle=true")
+    assert learned < 0.75 * before
+    assert shuffled > 0.95 * before
+
+
+@pytest.mark.parametrize("counterfactual", ["rl.counterfactual=0", "rl.counterfactual=1"])
+def test_no_reward_with_the_group_baseline_leaves_the_policy_bit_identical(setup, tmp_path_factory, counterfactual):
     init, before = setup[3], setup[4]
-    worker, _, after = serial_rlft(setup, tmp_path_factory, "rl.baseline=group", "reward.scale=0")
+    worker, _, after = serial_rlft(setup, tmp_path_factory, "rl.baseline=group", "reward.scale=0", counterfactual)
     fitted = load_checkpoint(init).policy
     trained = dict(worker.learner.policy.named_parameters())
     moved = [n for n, p in fitted.named_parameters() if not n.startswith("value_head") and not torch.equal(p, trained[n])]

@@ -28,7 +28,8 @@ RUN = "memtest"
 ACTOR = r"""
 import dataclasses, sys, time
 from magnified.config import load_config
-from magnified.io.rollout import encode_rollouts, example_rollout
+from magnified.io.rollout import encode_rollouts
+from magnified.io.rollout_example import example_rollout
 from magnified.transport.endpoints import ActorEndpoint
 from magnified.transport.session import open_session
 port, actor_id, count = sys.argv[1], sys.argv[2], int(sys.argv[3])

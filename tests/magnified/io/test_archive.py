@@ -13,7 +13,7 @@ from mcap.stream_reader import StreamReader
 
 from magnified.io.archive import (BEV_TOPIC, PLAN_TOPIC, ROLLOUTS_TOPIC, ArchiveError, ArchiveWriter, archive_files, iter_archive, summarize)
 from magnified.io.foxglove import classes_from_schema
-from magnified.io.rollout import example_rollout
+from magnified.io.rollout_example import example_rollout
 
 ROOT = Path(__file__).resolve().parents[3]
 CONFIG = {"rl": {"alpha": 0.1}, "transport": {"run": "demo"}}

@@ -78,7 +78,7 @@ def checkpoint():
 
 def archive():
     from magnified.io.archive import ArchiveError, ArchiveWriter, iter_archive
-    from magnified.io.rollout import example_rollout
+    from magnified.io.rollout_example import example_rollout
 
     rollouts = (example_rollout(i, actor_id="a", policy_version=i, num_agents=3) for i in range(10**6))
     w = ArchiveWriter(run, {"rl": {}}, max_bytes=60_000, chunk_size=4096)

@@ -11,7 +11,7 @@ from mcap.reader import make_reader
 
 from magnified.io.archive import ArchiveWriter, archive_files
 from magnified.io.foxglove import classes_from_schema, foxglove_messages, plan_scene
-from magnified.io.rollout import example_rollout
+from magnified.io.rollout_example import example_rollout
 
 ROOT = Path(__file__).resolve().parents[3]
 LAYOUT = ROOT / "docs" / "foxglove" / "magnified.json"

@@ -57,7 +57,7 @@ def no_unpickling():
 def clean_archive() -> tuple[bytes, tuple[str, ...]]:
     """(bytes of a real archive file written by ArchiveWriter with several chunks, scene ids in order)."""
     from magnified.io.archive import ArchiveWriter
-    from magnified.io.rollout import example_rollout
+    from magnified.io.rollout_example import example_rollout
 
     rollouts = [example_rollout(i, raster_px=64, num_agents=2) for i in range(8)]
     with tempfile.TemporaryDirectory() as tmp:

@@ -8,7 +8,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from magnified.io.rollout import (REJECT_REASONS, SCHEMA_VERSION, RolloutData, decode_rollouts, encode_png,
-                               encode_rollouts, example_rollout, messages, png_size)
+                               encode_rollouts, messages, png_size)
+from magnified.io.rollout_example import example_rollout
 
 VOCAB = 512
 RASTER = 128
@@ -189,7 +190,7 @@ def test_schema_3_carries_the_closed_loop_fields_and_schema_2_still_reads():
 
     r = replace(example_rollout(6), mode="closed_loop", episode_id="actor0:3:1:0", replan_index=2,
                 executed_xy=np.array([[0.5, 0.0], [1.0, 0.1], [1.5, 0.1]], np.float32))
-    assert SCHEMA_VERSION == 3
+    assert SCHEMA_VERSION >= 3
     back = RolloutData.from_proto(r.to_proto(), RolloutLimits())
     assert back.equals(r) and back.executed_xy.shape == (3, 2) and back.replan_index == 2
     old = example_rollout(6).to_proto()  # as a schema-2 writer sent it: none of the closed-loop fields
@@ -203,3 +204,31 @@ def test_schema_3_carries_the_closed_loop_fields_and_schema_2_still_reads():
         with pytest.raises(RolloutRejected) as e:
             RolloutData.from_proto(bad, RolloutLimits())
         assert e.value.reason == reason, field
+
+
+def test_schema_4_carries_the_alternatives_and_schema_3_still_reads():
+    from dataclasses import replace
+
+    from magnified.io.rollout import SCHEMA_VERSION, RolloutData, RolloutLimits, RolloutRejected
+
+    r = replace(example_rollout(7), alt_positions=np.array([0, 0, 2], np.int32),
+                alt_token_ids=np.array([5, 6, 7], np.int32), alt_reward_deltas=np.array([0.0, -0.5, 0.25], np.float32))
+    assert SCHEMA_VERSION == 4
+    back = RolloutData.from_proto(r.to_proto(), RolloutLimits(vocab_size=512))
+    assert back.equals(r) and back.alt_reward_deltas.tolist() == [0.0, -0.5, 0.25]
+    old = example_rollout(7).to_proto()  # as a schema-3 writer sent it: no alternatives
+    old.schema_version = 3
+    read = RolloutData.from_proto(old, RolloutLimits())
+    assert read.alt_positions.shape == read.alt_token_ids.shape == read.alt_reward_deltas.shape == (0,)
+    for field, value, reason in (("num_alternatives", 4, "length_mismatch"),
+                                 ("alt_positions", np.array([0, 0, 10**6], "<i4").tobytes(), "length_mismatch"),
+                                 ("alt_token_ids", np.array([0, 0, 10**6], "<i4").tobytes(), "token_out_of_vocab"),
+                                 ("alt_reward_deltas", np.full(3, np.inf, "<f4").tobytes(), "nonfinite"),
+                                 ("num_alternatives", 10**9, "oversized")):
+        bad = r.to_proto()
+        setattr(bad, field, value)
+        with pytest.raises(RolloutRejected) as e:
+            RolloutData.from_proto(bad, RolloutLimits(vocab_size=512))
+        assert e.value.reason == reason, field
+    with pytest.raises(ValueError, match="alt_token_ids"):
+        replace(r, alt_token_ids=np.array([5], np.int32))

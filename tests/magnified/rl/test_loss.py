@@ -4,7 +4,8 @@ import math
 import pytest
 import torch
 
-from magnified.rl.loss import kl_to_reference, normalise, rewards_to_go, rl_loss, sequence_level
+from magnified.rl.loss import (counterfactual_rows, kl_to_reference, normalise, rewards_to_go, rl_loss,
+                               sequence_level)
 
 
 def test_rewards_to_go_by_hand():
@@ -120,3 +121,45 @@ def test_exact_kl_gradient_is_the_closed_form_and_zero_at_the_reference():
     same = torch.randn(4, 5, 634, requires_grad=True)  # float32, a vocabulary of the built-in size
     grad = torch.autograd.grad(kl_to_reference(same, same.detach().clone(), actions, "exact").sum(), same)[0]
     assert float(grad.abs().max()) == 0.0, "at pi = pi_ref the KL moves nothing, not even by rounding"
+
+
+def test_counterfactual_rows_are_the_expected_gain_over_each_positions_alternatives():
+    torch.manual_seed(1)
+    logits = torch.randn(2, 3, 5, requires_grad=True)
+    logp_all = torch.log_softmax(logits, -1)
+    # row 0: three alternatives at position 1 (token 0 costs 1 more), row 1: two at position 2, one padded entry
+    positions = torch.tensor([[1, 1, 1], [2, 2, 0]])
+    token_ids = torch.tensor([[0, 2, 4], [1, 3, 0]])
+    deltas = torch.tensor([[-1.0, 0.0, 0.0], [0.0, -0.5, 7.0]])
+    valid = torch.tensor([[True, True, True], [True, True, False]])
+    got = counterfactual_rows(logp_all, positions, token_ids, deltas, valid)
+    p = logp_all.exp().detach()
+    p0 = p[0, 1, [0, 2, 4]]
+    b0 = (p0 * deltas[0]).sum() / p0.sum()
+    p1 = p[1, 2, [1, 3]]
+    b1 = (p1 * deltas[1, :2]).sum() / p1.sum()
+    assert got[0].item() == pytest.approx((p0 * (deltas[0] - b0)).sum().item(), abs=1e-6)
+    assert got[1].item() == pytest.approx((p1 * (deltas[1, :2] - b1)).sum().item(), abs=1e-6)
+    got.sum().backward()  # ascending it moves mass off the costly alternatives, and nowhere else
+    g = logits.grad
+    assert g[0, 1, 0] < 0 < g[0, 1, 2] and g[1, 2, 3] < 0 < g[1, 2, 1]
+    assert g[0, 0].abs().max() == 0 and g[1, 0].abs().max() == 0 and g[0, 2].abs().max() == 0
+
+
+def test_the_counterfactual_term_adds_to_the_policy_gradient_and_vanishes_without_reward_changes():
+    torch.manual_seed(2)
+    logits, ref = torch.randn(2, 3, 4, requires_grad=True), torch.randn(2, 3, 4)
+    actions = torch.tensor([[0, 1, 2], [3, 2, 1]])
+    rewards, mask = torch.tensor([[0.0, -1.0, 0.0], [0.0, 0.0, -2.0]]), torch.ones(2, 3, dtype=torch.bool)
+    kw = dict(alpha=0.5, value_coef=0.0, baseline="value", advantage_norm="none")
+    alts = (torch.tensor([[0, 0], [1, 1]]), torch.tensor([[0, 3], [2, 1]]), torch.tensor([[0.0, -1.0], [0.0, 0.5]]),
+            torch.ones(2, 2, dtype=torch.bool))
+    plain = rl_loss(logits, ref, torch.zeros(2, 3), actions, rewards, mask, **kw)
+    off = rl_loss(logits, ref, torch.zeros(2, 3), actions, rewards, mask, counterfactual=0.0, alternatives=alts, **kw)
+    on = rl_loss(logits, ref, torch.zeros(2, 3), actions, rewards, mask, counterfactual=2.0, alternatives=alts, **kw)
+    flat = rl_loss(logits, ref, torch.zeros(2, 3), actions, rewards, mask, counterfactual=2.0,
+                   alternatives=alts[:2] + (torch.zeros(2, 2), alts[3]), **kw)
+    extra = counterfactual_rows(torch.log_softmax(logits, -1), *alts).sum() / 2
+    assert off.pg.item() == plain.pg.item() == flat.pg.item()
+    assert on.pg.item() == pytest.approx(plain.pg.item() - 2.0 * extra.item(), abs=1e-6)
+    assert on.kl.item() == plain.kl.item()

@@ -61,7 +61,8 @@ def make_weights(mb: float, version: int) -> bytes:
 def _learner(session, run, cmd):
     import dataclasses
 
-    from magnified.io.rollout import RolloutLimits, example_rollout
+    from magnified.io.rollout import RolloutLimits
+    from magnified.io.rollout_example import example_rollout
     from magnified.transport.endpoints import LearnerEndpoint
 
     with LearnerEndpoint(session, run, RolloutLimits(vocab_size=VOCAB, max_raster_px=128), queue_size=64) as ep:
@@ -87,7 +88,7 @@ def _learner(session, run, cmd):
 
 
 def _actor(session, run, cmd, actor_id):
-    from magnified.io.rollout import example_rollout
+    from magnified.io.rollout_example import example_rollout
     from magnified.transport.endpoints import ActorEndpoint
     from magnified.io.weights_integrity import WeightsRefused
     from magnified.transport.session import find_learner_runs, resolve_run
@@ -327,7 +328,8 @@ def test_malformed_messages_are_counted_while_good_ones_arrive(workers):
 
     from collections import Counter
 
-    from magnified.io.rollout import decode_rollouts, encode_rollouts, example_rollout
+    from magnified.io.rollout import decode_rollouts, encode_rollouts
+    from magnified.io.rollout_example import example_rollout
 
     port = free_port()
     learner = workers("learner", port, "fuzz")

@@ -1,0 +1,88 @@
+"""Counterfactual integer tokens: the table of integer pieces, their positions in a plan, and what moving a
+waypoint's integer part would have cost on a fixture road."""
+from __future__ import annotations
+
+import numpy as np
+
+from magnified.config import Config, RewardConfig
+from magnified.inputs.codec import align_tokens, decode_plan, encode_plan
+from magnified.inputs.tokenizer import BuiltinTokenizer
+from magnified.metrics.planning import score_plans
+from magnified.policy.base import PlanResult
+from magnified.rl.alternatives import IntegerTokens, alternatives, integer_positions
+from magnified.rl.rewards import Reward
+from magnified.inputs.codec import upsample
+from tests.fixtures import AgentSpec, straight_road_scene
+
+TOK = BuiltinTokenizer()
+TABLE = IntegerTokens(TOK)
+
+
+def text_plan(xy: np.ndarray) -> PlanResult:
+    """The PlanResult of a plan written as text and tokenized by the built-in tokenizer (EOS at the end)."""
+    text = encode_plan(xy)
+    enc = TOK.encode(text)
+    offsets = np.concatenate([np.asarray(enc.offsets, np.int64), [[len(text), len(text)]]])
+    decoded = decode_plan(text, len(xy))
+    return PlanResult(xy=decoded.xy, hz=2.0, num_parsed=len(xy), parse_ok=True, decoded=decoded,
+                      alignment=align_tokens(decoded, offsets, len(xy)), text=text,
+                      tokens=np.asarray(enc.ids + [TOK.eos_id], np.int64))
+
+
+def test_the_table_knows_plain_and_comma_integers_and_their_signs():
+    assert TABLE.of_id[TOK.encode("12").ids[0]] == (False, False, 12)
+    assert TABLE.of_id[TOK.encode(", -3").ids[0]] == (True, True, 3)
+    assert TABLE.of_id[TOK.encode("-0").ids[0]] == (False, True, 0)
+    assert TOK.encode(".5").ids[0] not in TABLE.of_id
+    ids, values = TABLE.candidates(TOK.encode("-0").ids[0], -0.5, 1.0)  # "-0" ".5"
+    assert sorted(values.tolist()) == [-1.5, -0.5, 0.5]  # -1.5, -0.5 and "0" ".5"
+    assert [TOK.decode([i]) for i in ids[np.argsort(values)]] == ["-1", "-0", "0"]
+    ids, values = TABLE.candidates(TOK.encode(", 2").ids[0], 2.25, 2.0)
+    assert sorted(values.tolist()) == [0.25, 1.25, 2.25, 3.25, 4.25]
+    assert all(TOK.decode([i]).startswith(", ") for i in ids)
+
+
+def test_integer_positions_find_each_waypoints_x_and_y():
+    plan = text_plan(np.array([[5.25, -0.5], [10.5, 1.0], [15.75, 3.25]]))
+    where = integer_positions(plan.tokens, plan.alignment.waypoint_token, TABLE)
+    assert [[TOK.decode([plan.tokens[i]]) for i in row] for row in where] == [
+        ["5", ", -0"], ["10", ", 1"], ["15", ", 3"]]
+
+
+def test_alternatives_price_moving_a_waypoint_into_a_car_or_off_the_road():
+    # ego in lane 0 (y = 0) at 10 m/s; a car parked in lane 1 (y = 3.7) beside waypoint 4 (x = 20); the road edge
+    # at y = -1.85, so an ego box (2 m wide) centred below y = -0.85 is off-road.
+    scene = straight_road_scene(agents=(AgentSpec(x=20.0, y=3.7, length=4.5, width=2.0),)).in_ego_frame()
+    xy = np.column_stack([5.0 * np.arange(1, 9), np.full(8, 0.25)])
+    plan = text_plan(xy)
+    cfg = Config()
+    costs = score_plans(scene, upsample(plan.xy, 2.0, 10.0)[None])
+    assert costs.overlap.sum() == 0 and not costs.offroad.any()
+    reward = Reward(cfg.reward)
+    alts = alternatives(scene, plan, costs, reward, TABLE, 5, 4.0)
+    where = integer_positions(plan.tokens, plan.alignment.waypoint_token, TABLE)
+    for pos in np.unique(alts.positions):  # the sampled token is one alternative, at no change
+        sel = alts.positions == pos
+        assert alts.reward_deltas[sel][alts.token_ids[sel] == plan.tokens[pos]].tolist() == [0.0]
+
+    def delta(w, d, value):
+        sel = alts.positions == where[w, d]
+        ids, values = TABLE.candidates(int(plan.tokens[where[w, d]]), float(plan.xy[w, d]), 4.0)
+        tid = ids[np.isclose(values, value)][0]
+        return float(alts.reward_deltas[sel][alts.token_ids[sel] == tid][0])
+
+    w_o = cfg.reward.w_o
+    assert delta(3, 1, 3.25) == -(1 - w_o)  # beside the parked car: an overlap
+    assert delta(0, 1, 3.25) == 0.0  # far behind it: free
+    assert delta(0, 1, -1.25) == -w_o and delta(6, 1, -2.25) == -w_o  # over the edge
+    assert delta(0, 1, -0.25) == 0.0  # the sign flips the fraction: -0.25 is still on the road
+    assert delta(3, 0, 21.0) == 0.0  # along the lane
+    none = alternatives(scene, plan, costs, Reward(RewardConfig(scale=0.0)), TABLE, 5, 4.0)
+    assert len(none.positions) == len(alts.positions) and not none.reward_deltas.any()
+
+
+def test_no_alternatives_without_a_radius():
+    scene = straight_road_scene().in_ego_frame()
+    plan = text_plan(np.column_stack([5.0 * np.arange(1, 9), np.zeros(8)]))
+    costs = score_plans(scene, upsample(plan.xy, 2.0, 10.0)[None])
+    assert alternatives(scene, plan, costs, Reward(), TABLE, 5, 0.0).positions.shape == (0,)
