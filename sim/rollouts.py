@@ -21,6 +21,7 @@ from magnified.io.rollout import RolloutData
 from magnified.metrics.planning import PlanCosts
 from magnified.policy.base import PlanResult
 from magnified.policy.planner import ModelPlanner
+from magnified.rl.alternatives import IntegerTokens, executed_alternatives
 from magnified.rl.rewards import Reward, waypoint_costs
 from magnified.rl.scoring import ScoredPlan, collect_rollouts, steps_per_waypoint, to_rollout
 from magnified.types.route import with_route
@@ -135,8 +136,10 @@ def drive_and_score(world: World, planner, reward: Reward, settings: EvalSetting
                 on_plan=lambda step, obs, results: seen.append((step, obs, results)))
     h, s, out = settings.horizon_steps, steps_per_waypoint(cfg), []
     spans = [(step, min(settings.replan_every, h - step)) for step, _, _ in seen]
+    table = IntegerTokens(planner.tokenizer) if cfg.rl.counterfactual > 0 else None
     for i in range(len(seen[0][1]) if seen else 0):
         ego_xy, costs = world.executed(i)  # (H, 2) world frame; (1, H) on the executed states
+        boxes = None if table is None else world.agent_boxes(i)
         scored = [score_segment(results[i], costs, step, n, reward, cfg) for (_, _, results), (step, n)
                   in zip(seen, spans)]
         togo = returns_to_go([p.terms["executed"] for p in scored], cfg.rl.gamma_replan)
@@ -144,10 +147,12 @@ def drive_and_score(world: World, planner, reward: Reward, settings: EvalSetting
         for r, ((step, obs, results), (_, n)) in enumerate(zip(seen, spans)):
             scene, plan = obs[i], results[i]
             with_g = with_return_to_go(scored[r], plan, togo[r], n // s, reward.cfg.level)
+            alts = None if boxes is None else executed_alternatives(scene, plan, *boxes, step, n // s, reward, table,
+                                                                    cfg.rl.counterfactual_radius, cfg.trajectory.sim_hz)
             rollout = to_rollout(scene.in_ego_frame(), plan, with_g, run=run, actor_id=actor_id,
                                  policy_version=policy_version, seed=seed,
                                  group_id=(f"{actor_id}:{batch_index}:{i // samples_per_scene}" if r == 0
-                                           else f"{episode}:{r}"))
+                                           else f"{episode}:{r}"), alts=alts)
             out.append(dataclasses.replace(rollout, mode="closed_loop", episode_id=episode, replan_index=r,
                                            executed_xy=scene.ego_frame().to_local(ego_xy[step:step + n])))
     return out

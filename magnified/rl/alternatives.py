@@ -14,9 +14,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from magnified.metrics.planning import PlanCosts, road_edge_index, scene_agents, score_plans_against
+from magnified.inputs.codec import upsample
+from magnified.metrics.geometry import plan_headings
+from magnified.metrics.planning import road_edge_index, scene_agents, score_plans_against
 from magnified.policy.base import PlanResult
 from magnified.rl.rewards import Reward
+from magnified.types.frame import Frame
 from magnified.types.scene import Scene
 
 _INTEGER = re.compile(r"(, )?(-?)([0-9]{1,2})")
@@ -83,14 +86,16 @@ def point_rewards(reward: Reward, overlap: np.ndarray, offroad: np.ndarray) -> n
     return -(reward.weights.get("overlap", 0.0) * overlap + reward.weights.get("offroad", 0.0) * offroad)
 
 
-def alternatives(scene: Scene, plan: PlanResult, costs: PlanCosts, reward: Reward, table: IntegerTokens,
-                 steps_per_waypoint: int, radius: float) -> Alternatives:
-    """The counterfactual integer tokens of a sampled plan in `scene` (its SDC's ego frame at t0); `costs`
-    is the plan's own 10 Hz PlanCosts (its headings are reused)."""
-    k = plan.num_parsed
-    if k == 0 or plan.tokens is None or plan.alignment is None or radius <= 0:
+def alternatives_against(plan: PlanResult, num_waypoints: int, ego_size: tuple[float, float], agent_corners: np.ndarray,
+                         agent_valid: np.ndarray, edges, reward: Reward, table: IntegerTokens, radius: float,
+                         hz: float = 10.0, frame: Frame = Frame()) -> Alternatives:
+    """The counterfactual integer tokens of the plan's first `num_waypoints` waypoints, each alternative placed at
+    its waypoint's own step against the other agents' boxes there: agent_corners (A, N, 4, 2) and agent_valid
+    (A, N), N = num_waypoints, and the road edges (EdgeIndex or None), all in the coordinates where the plan's
+    frame (its ego at t0, heading +x) is `frame`. The ego box takes the sampled plan's tangent heading."""
+    k = min(num_waypoints, plan.num_parsed)
+    if k <= 0 or plan.tokens is None or plan.alignment is None or radius <= 0:
         return Alternatives.empty()
-    s = steps_per_waypoint
     where = integer_positions(plan.tokens, plan.alignment.waypoint_token[:k], table)  # (K, 2)
     rows = []  # (waypoint, coordinate, position, token ids (C,), values (C,))
     for w in range(k):
@@ -107,12 +112,11 @@ def alternatives(scene: Scene, plan: PlanResult, costs: PlanCosts, reward: Rewar
     for w, d, _, ids, values in rows:
         xy[d * c:d * c + len(values), w, d] = values
         ok[d * c:d * c + len(values), w] = True
-    steps = (np.arange(k) + 1) * s - 1  # each waypoint's own 10 Hz step
-    corners, valid = scene_agents(scene, k * s)
-    heading = np.repeat(costs.heading[:1, steps], 2 * c + 1, 0)  # (2C + 1, K) the sampled plan's headings
-    tr, t0, sdc = scene.tracks, scene.current_time_index, scene.sdc_index
-    scored = score_plans_against(xy, heading, (float(tr.length[sdc, t0]), float(tr.width[sdc, t0])),
-                                 corners[:, steps], valid[:, steps], road_edge_index(scene.roadgraph), ok)
+    s = int(round(hz / plan.hz))
+    steps = (np.arange(k) + 1) * s - 1  # each waypoint's own step
+    heading = plan_headings(upsample(np.asarray(plan.xy, np.float64), plan.hz, hz)[None], 0.0)[0, steps]  # (K,)
+    scored = score_plans_against(frame.to_world(xy), np.repeat(heading[None] + frame.yaw, 2 * c + 1, 0), ego_size,
+                                 agent_corners[:, :k], agent_valid[:, :k], edges, ok)
     r = point_rewards(reward, scored.overlap, scored.offroad & scored.offroad_valid)  # (2C + 1, K)
     delta = r - r[-1:]
     positions, token_ids, deltas = [], [], []
@@ -122,3 +126,35 @@ def alternatives(scene: Scene, plan: PlanResult, costs: PlanCosts, reward: Rewar
         deltas.append(delta[d * c:d * c + len(ids), w])
     return Alternatives(np.concatenate(positions).astype(np.int32), np.concatenate(token_ids).astype(np.int32),
                         np.concatenate(deltas).astype(np.float32))
+
+
+def sdc_size(scene: Scene) -> tuple[float, float]:
+    """The SDC's logged length and width at the current time [m]."""
+    tr, t0, sdc = scene.tracks, scene.current_time_index, scene.sdc_index
+    return float(tr.length[sdc, t0]), float(tr.width[sdc, t0])
+
+
+def alternatives(scene: Scene, plan: PlanResult, reward: Reward, table: IntegerTokens, radius: float,
+                 sim_hz: float = 10.0) -> Alternatives:
+    """Open loop: the counterfactual integer tokens of a plan in `scene` (its SDC's ego frame at t0), against
+    the logged agents."""
+    k = plan.num_parsed
+    s = int(round(sim_hz / plan.hz))
+    corners, valid = scene_agents(scene, max(k, 1) * s)
+    steps = (np.arange(k) + 1) * s - 1
+    return alternatives_against(plan, k, sdc_size(scene), corners[:, steps], valid[:, steps],
+                                road_edge_index(scene.roadgraph), reward, table, radius, sim_hz)
+
+
+def executed_alternatives(scene: Scene, plan: PlanResult, agent_corners: np.ndarray, agent_valid: np.ndarray,
+                          start: int, num_waypoints: int, reward: Reward, table: IntegerTokens, radius: float,
+                          sim_hz: float = 10.0) -> Alternatives:
+    """Closed loop: the counterfactual integer tokens of the `num_waypoints` waypoints a plan made at drive step
+    `start` had executed, against the other agents as they were simulated: agent_corners (A, S, 4, 2) and
+    agent_valid (A, S) at the drive's steps 1..S in the world frame of `scene`, the observation the plan was made
+    from (its SDC at the re-plan point is the plan's origin)."""
+    s = int(round(sim_hz / plan.hz))
+    steps = start + (np.arange(num_waypoints) + 1) * s - 1
+    inside = steps[steps < agent_corners.shape[1]]
+    return alternatives_against(plan, len(inside), sdc_size(scene), agent_corners[:, inside], agent_valid[:, inside],
+                                road_edge_index(scene.roadgraph), reward, table, radius, sim_hz, scene.ego_frame())

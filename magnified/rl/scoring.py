@@ -106,8 +106,8 @@ def collect_rollouts(planner, reward: Reward, scenes: list[Scene], *, samples_pe
     out = []
     for i, (s, p) in enumerate(zip(egos, plans)):
         scored = score_plan(s, p, cfg, reward)
-        alts = None if table is None else alternatives(s, p, scored.costs, reward, table, steps_per_waypoint(cfg),
-                                                       cfg.rl.counterfactual_radius)
+        alts = None if table is None else alternatives(s, p, reward, table, cfg.rl.counterfactual_radius,
+                                                       cfg.trajectory.sim_hz)
         out.append(to_rollout(s, p, scored, run=run, actor_id=actor_id, policy_version=policy_version, seed=seed,
                               group_id=f"{actor_id}:{batch_index}:{i // samples_per_scene}", alts=alts))
     return out

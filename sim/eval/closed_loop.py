@@ -109,6 +109,9 @@ class World(Protocol):
         """Drive i so far: the ego's (S, 2) world-frame path and its per-step costs (1, S) against the other
         agents as they moved."""
 
+    def agent_boxes(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Drive i's other agents as they moved, world frame: corners (A, S, 4, 2) and valid (A, S) at steps 1..S."""
+
 
 class LogReplayWorld:
     """Log scenes in the stateless simulator: other agents by log replay or IDM, the ego by the dynamics."""
@@ -132,6 +135,9 @@ class LogReplayWorld:
 
     def executed(self, i: int) -> tuple[np.ndarray, PlanCosts]:
         return executed_boxes(self.states[i])[0], closed_loop_record(self.states[i], 0.0, self.dt).costs
+
+    def agent_boxes(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        return executed_boxes(self.states[i])[2:]
 
     def fork(self, rows: list[int]) -> LogReplayWorld:
         """A world whose drive j continues this world's drive rows[j] from its current state (the simulator's

@@ -70,6 +70,33 @@ def test_costs_land_on_the_executed_segment_and_come_back_as_return_to_go(planne
         assert np.count_nonzero(r.token_rewards) == 1
 
 
+def test_closed_loop_alternatives_price_the_executed_waypoints_against_the_simulated_agents():
+    """Log agents and waypoint dynamics drive the log here, so each re-plan's alternatives must be the open-loop
+    ones on the log scene at that time, cut to the executed waypoints."""
+    from magnified.rl.alternatives import IntegerTokens, alternatives
+    from magnified.types.route import with_route
+    from tests.fixtures import AgentSpec
+
+    cfg = load_config(None, ["actor.mode=closed_loop", "actor.replan_every=10", "rl.counterfactual=1"])
+    tok = build_tokenizer(cfg.tokenizer)
+    planner = ModelPlanner(ScriptedPolicy(tok, encode_plan(STRAIGHT)), tok, cfg)
+    scene = straight_road_scene(agents=(AgentSpec(x=40.0, y=3.7, length=4.5, width=2.0),))  # parked, next lane
+    rollouts = drive_scenes(planner, [scene], samples=1)
+    table, reward = IntegerTokens(tok), Reward(cfg.reward)
+    priced = 0
+    for r in rollouts:
+        assert len(r.alt_positions) and r.alt_positions.max() <= r.waypoint_token_ends[1]  # executed waypoints only
+        plan = planner.plan([with_route(scene.with_current_time(r.time_index)).in_ego_frame()], greedy=True)[0]
+        log = with_route(scene.with_current_time(r.time_index)).in_ego_frame()
+        want = alternatives(log, plan, reward, table, cfg.rl.counterfactual_radius)
+        keep = want.positions <= r.waypoint_token_ends[1]
+        np.testing.assert_array_equal(r.alt_positions, want.positions[keep])
+        np.testing.assert_array_equal(r.alt_token_ids, want.token_ids[keep])
+        np.testing.assert_array_equal(r.alt_reward_deltas, want.reward_deltas[keep])
+        priced += int((r.alt_reward_deltas < 0).sum())
+    assert priced > 0  # moving into the parked car or off the road costs something on some re-plan
+
+
 class BranchPolicy:
     """Sampling K > 1 plans per input: plan j drives straight on (j even) or stands still (j odd); any other
     call (the median continuation) drives straight on."""

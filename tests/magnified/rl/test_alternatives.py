@@ -59,7 +59,7 @@ def test_alternatives_price_moving_a_waypoint_into_a_car_or_off_the_road():
     costs = score_plans(scene, upsample(plan.xy, 2.0, 10.0)[None])
     assert costs.overlap.sum() == 0 and not costs.offroad.any()
     reward = Reward(cfg.reward)
-    alts = alternatives(scene, plan, costs, reward, TABLE, 5, 4.0)
+    alts = alternatives(scene, plan, reward, TABLE, 4.0)
     where = integer_positions(plan.tokens, plan.alignment.waypoint_token, TABLE)
     for pos in np.unique(alts.positions):  # the sampled token is one alternative, at no change
         sel = alts.positions == pos
@@ -77,12 +77,11 @@ def test_alternatives_price_moving_a_waypoint_into_a_car_or_off_the_road():
     assert delta(0, 1, -1.25) == -w_o and delta(6, 1, -2.25) == -w_o  # over the edge
     assert delta(0, 1, -0.25) == 0.0  # the sign flips the fraction: -0.25 is still on the road
     assert delta(3, 0, 21.0) == 0.0  # along the lane
-    none = alternatives(scene, plan, costs, Reward(RewardConfig(scale=0.0)), TABLE, 5, 4.0)
+    none = alternatives(scene, plan, Reward(RewardConfig(scale=0.0)), TABLE, 4.0)
     assert len(none.positions) == len(alts.positions) and not none.reward_deltas.any()
 
 
 def test_no_alternatives_without_a_radius():
     scene = straight_road_scene().in_ego_frame()
     plan = text_plan(np.column_stack([5.0 * np.arange(1, 9), np.zeros(8)]))
-    costs = score_plans(scene, upsample(plan.xy, 2.0, 10.0)[None])
-    assert alternatives(scene, plan, costs, Reward(), TABLE, 5, 0.0).positions.shape == (0,)
+    assert alternatives(scene, plan, Reward(), TABLE, 0.0).positions.shape == (0,)
