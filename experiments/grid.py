@@ -38,6 +38,9 @@ RLFT_VARIANTS: dict[str, tuple[str, ...]] = {
     # steps and batch, so the same rollout budget). Evaluated beside it open loop and closed loop with log
     # and with IDM agents.
     CLOSED_LOOP: ("actor.mode=closed_loop",),
+    # The expected policy gradient over each waypoint's integer tokens, from the actors' counterfactual costs
+    # (docs/design.md); the actors take the setting too.
+    "counterfactual=3": ("rl.counterfactual=3",),
 }
 CLAIM_CELLS = (DEFAULT_RLFT, NO_REWARD, SHUFFLED, CLOSED_LOOP)  # run on several RL seeds per SFT seed (--rl-seeds)
 CLOSED_CELLS = (DEFAULT_RLFT, CLOSED_LOOP)  # the RLFT cells evaluated closed loop too
@@ -45,6 +48,7 @@ DEFAULT_ALPHA = "0.7"  # configs/default.toml's rl.alpha: the DEFAULT_RLFT cell 
 W_O_SWEEP = ("w_o=0", "w_o=0.25", DEFAULT_RLFT, "w_o=0.75", "w_o=1")
 ALPHA_SWEEP = ("alpha=0", "alpha=0.1", "alpha=0.3", "alpha=0.5", DEFAULT_RLFT)
 LEVEL_SWEEP = (DEFAULT_RLFT, "sequence")
+COUNTERFACTUAL_SWEEP = (DEFAULT_RLFT, "counterfactual=3")
 ABLATION_COLUMNS = (("ade_8s", "ADE@8s [m]"), ("overlap_rate", "Overlap Rate"), ("offroad_rate", "Off-Road Rate"),
                     ("route_progress", "Route Progress"), ("parse_failure_rate", "Parse failures"))
 OPEN_LOOP_K = 80  # re-plan period = the 8 s horizon at 10 Hz: the t0 plan is executed, i.e. open loop

@@ -7,8 +7,9 @@ import math
 from pathlib import Path
 
 from experiments.claims import RATE_LABELS, comparison_line, sampled_line
-from experiments.grid import (ABLATION_COLUMNS, ALPHA_SWEEP, CLOSED_LOOP, DEFAULT_ALPHA, DEFAULT_RLFT, LEVEL_SWEEP,
-                              NO_REWARD, RLFT_VARIANTS, SFT_LABELS, SFT_VARIANTS, SHUFFLED, W_O_SWEEP, eval_dir, rlft_dir)
+from experiments.grid import (ABLATION_COLUMNS, ALPHA_SWEEP, CLOSED_LOOP, COUNTERFACTUAL_SWEEP, DEFAULT_ALPHA,
+                              DEFAULT_RLFT, LEVEL_SWEEP, NO_REWARD, RLFT_VARIANTS, SFT_LABELS, SFT_VARIANTS, SHUFFLED,
+                              W_O_SWEEP, eval_dir, rlft_dir)
 from experiments.report import IMITATION_COLUMNS, PLANNING_COLUMNS, decoding, replan_period
 from magnified.rl.trend import TREND_PREFACE, run_trend, trend_line
 from sim.compare import Comparison, compare_dirs, compare_pooled, verdict, write_outputs
@@ -247,7 +248,8 @@ def write_report(root: Path, seeds: list[int], rl_seeds: int = 1) -> Path:
                 "rewards, each batch's permuted across its plans. RLFT's effect is its distance from these rows.",
                 "", md_table(opened, labels, ABLATION_COLUMNS), ""]
     for title, sweep in (("w_o trade-off", W_O_SWEEP), ("KL weight α", ALPHA_SWEEP),
-                         ("token- vs sequence-level reward", LEVEL_SWEEP)):
+                         ("token- vs sequence-level reward", LEVEL_SWEEP),
+                         ("counterfactual integer tokens", COUNTERFACTUAL_SWEEP)):
         labels = {"sft": "SFT", **{f"rlft_{v}": rlft_label(v) for v in sweep}}
         out += [f"## Ablation: {title} (open loop)", "", md_table(opened, labels, ABLATION_COLUMNS), ""]
     if tradeoff_plot(opened, root / "wo_tradeoff.png"):
