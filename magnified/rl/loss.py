@@ -61,12 +61,17 @@ def rewards_to_go(rewards: torch.Tensor, mask: torch.Tensor, gamma: float) -> to
     return out * mask
 
 
-def normalise(x: torch.Tensor, mask: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
-    """(x - mean) / std over the valid entries of the whole batch; zero elsewhere."""
+def mean_std(x: torch.Tensor, mask: torch.Tensor, eps: float = 1e-8) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and std (sqrt(var + eps)) of x over the valid entries of the whole batch."""
     n = mask.sum().clamp(min=1)
     mean = (x * mask).sum() / n
-    var = (((x - mean) * mask) ** 2).sum() / n
-    return (x - mean) / torch.sqrt(var + eps) * mask
+    return mean, torch.sqrt((((x - mean) * mask) ** 2).sum() / n + eps)
+
+
+def normalise(x: torch.Tensor, mask: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
+    """(x - mean) / std over the valid entries of the whole batch; zero elsewhere."""
+    mean, std = mean_std(x, mask, eps)
+    return (x - mean) / std * mask
 
 
 def token_logprobs(logits: torch.Tensor, actions: torch.Tensor, temperature: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -151,9 +156,7 @@ def advantage_scale(adv_raw: torch.Tensor, mask: torch.Tensor, advantage_norm: s
     which the counterfactual term shares so both stay in one unit (group normalisation: the batch's std too)."""
     if advantage_norm == "none":
         return torch.ones((), device=adv_raw.device)
-    n = mask.sum().clamp(min=1)
-    mean = (adv_raw * mask).sum() / n
-    return torch.sqrt((((adv_raw - mean) * mask) ** 2).sum() / n + eps)
+    return mean_std(adv_raw, mask, eps)[1]
 
 
 def counterfactual_rows(logp_all: torch.Tensor, positions: torch.Tensor, token_ids: torch.Tensor,
