@@ -157,7 +157,7 @@ def test_replan_every_must_fall_between_waypoints(planner):
 
 
 def test_highway_closed_loop_drives_live_episodes_against_their_traffic():
-    cfg = load_config("configs/highway.toml", ["actor.mode=closed_loop"])
+    cfg = load_config("configs/highway.toml", ["actor.mode=closed_loop", "rl.counterfactual=1"])
     tok = build_tokenizer(cfg.tokenizer)
     planner = ModelPlanner(ScriptedPolicy(tok, encode_plan(STRAIGHT * 2.5)), tok, cfg)  # 25 m/s along the lane
     rollouts = collect_highway_rollouts(planner, Reward(cfg.reward), 1, samples_per_scene=2, run="r", actor_id="a",
@@ -168,3 +168,6 @@ def test_highway_closed_loop_drives_live_episodes_against_their_traffic():
         assert r.executed_xy.shape == (10, 2) and np.isfinite(r.executed_xy).all()
         assert np.all(np.diff(r.executed_xy[:, 0]) > 0), "the ego drives forward along its plan"
         assert np.isfinite(r.token_rewards).all() and "return_to_go" in r.reward_terms
+        # the executed waypoints' alternatives, priced against highway-env's traffic as it drove
+        assert len(r.alt_positions) and r.alt_positions.max() <= r.waypoint_token_ends[1]
+    assert any((r.alt_reward_deltas < 0).any() for r in rollouts)  # a lane's width off: the next car or the edge
