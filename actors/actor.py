@@ -114,11 +114,13 @@ class Actor:
             self.try_pull()
         last_print = 0.0
         while not should_stop():
-            if not self.ensure_learner(should_stop):
-                log.info("%s: no learner came back; stopping", self.actor_id)
-                break
+            # The stop flag first: a learner that said stop and left (while this actor was busy sampling) is done,
+            # not crashed, and is not waited for.
             if self.endpoint.stop_requested():
                 log.info("%s: the learner says stop", self.actor_id)
+                break
+            if not self.ensure_learner(should_stop):
+                log.info("%s: no learner came back; stopping", self.actor_id)
                 break
             announced = self.endpoint.latest_announced_version()
             # != rather than >: a learner restarted from an older checkpoint serves a lower version.

@@ -1,4 +1,5 @@
-"""Actor helpers: scene shards and the command line (the full loop runs in tests/learner/test_rlft_processes.py)."""
+"""Actor helpers: scene shards, the command line, leaving after the learner's stop (the full loop runs in
+tests/learner/test_rlft_processes.py)."""
 import subprocess
 import sys
 from pathlib import Path
@@ -38,3 +39,30 @@ def test_actor_reward_overrides_are_refused_and_say_the_learner_wins():
 def test_zero_actors_is_an_error():
     out = subprocess.run([sys.executable, "-m", "actors", "--n", "0"], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert out.returncode == 2 and out.stderr.startswith("error: --n 0")
+
+
+class GoneLearner:
+    """An actor endpoint whose learner said stop and then left."""
+
+    actor_id = "actor0-test"
+
+    def learner_alive(self) -> bool:
+        return False
+
+    def stop_requested(self) -> bool:
+        return True
+
+
+def test_an_actor_leaves_at_once_when_the_learner_said_stop_before_going(monkeypatch):
+    """A busy actor can miss the learner's last seconds: the kept stop flag, not the liveliness, decides."""
+    import actors.actor as actor_module
+    from magnified.config import load_config
+
+    def no_waiting(seconds):
+        raise AssertionError(f"the actor waited {seconds} s for a learner that had finished")
+
+    monkeypatch.setattr(actor_module.time, "sleep", no_waiting)
+    actor = actor_module.Actor(GoneLearner(), [None] * 4, 0, 1, load_config(None, []), "r")
+    actor.planner = object()  # weights already pulled
+    actor.iteration = lambda: (_ for _ in ()).throw(AssertionError("sampled after the stop"))
+    actor.run_loop(lambda: False)
