@@ -18,6 +18,8 @@ RATE_KEYS = ("overlap_rate", "offroad_rate", "parse_failure_rate", "kinematic_in
 CONTINUOUS_KEYS = ("ade_3s", "ade_5s", "ade_8s", "fde_3s", "fde_5s", "fde_8s", "overlap_count", "route_progress")
 SAMPLE_KEYS = ("overlap_rate", "offroad_rate", "ade_8s", "overlap_count")  # per-scene means over K sampled plans
 SECTIONS = ("open_loop", "closed_loop")  # the per-scene metric records
+# closed loop: parse_failure_rate is the share of a drive's plans that failed to parse, a mean, not a 0/1 rate
+SHARE_KEYS = {"closed_loop": ("parse_failure_rate",)}
 SAMPLES = "samples"  # a per_scene line's optional means over K sampled plans
 SAMPLES_SECTION = "samples_open_loop"  # its section in the comparison
 TITLES = {"open_loop": "open loop", "closed_loop": "closed loop", SAMPLES_SECTION: "sampled plans, open loop"}
@@ -170,7 +172,8 @@ def compare_lines(base: str, other: str, b_lines: list[dict], o_lines: list[dict
     if resamples < MIN_RESAMPLES:
         raise CompareError(f"{resamples} bootstrap resamples are fewer than {MIN_RESAMPLES}, --resamples")
     rates, continuous = {}, {}  # section -> key -> RateComparison / MeanComparison
-    plan = [(s, s, RATE_KEYS, CONTINUOUS_KEYS) for s in SECTIONS]
+    plan = [(s, s, tuple(k for k in RATE_KEYS if k not in SHARE_KEYS.get(s, ())), CONTINUOUS_KEYS + SHARE_KEYS.get(s, ()))
+            for s in SECTIONS]
     if all(any(isinstance(x.get(SAMPLES), dict) for x in side) for side in (b_lines, o_lines)):
         extra = sorted({k for x in b_lines + o_lines for k in (x.get(SAMPLES) or {}) if k not in SAMPLE_KEYS + ("k",)})
         plan.append((SAMPLES, SAMPLES_SECTION, (), SAMPLE_KEYS + tuple(extra)))

@@ -226,3 +226,16 @@ def test_pooled_comparison_stacks_the_pairs_of_every_seed(tmp_path):
     assert sum(x.fixed for x in single) == r.fixed
     with pytest.raises(compare.CompareError):
         compare.compare_pooled([])
+
+
+def test_closed_loop_parse_failures_are_a_share_per_drive_compared_as_a_mean(tmp_path):
+    """A drive's parse_failure_rate is the share of its plans that failed (1 of 8: 0.125); open loop it is 0/1."""
+    def line(i, share):
+        return scene_line(i, metric_record(), metric_record(parse_failure_rate=share))
+
+    base = write_eval(tmp_path / "a", [line(i, 0.0) for i in range(40)])
+    other = write_eval(tmp_path / "b", [line(i, 0.125 * (i % 3 == 0)) for i in range(40)])
+    c = compare.compare_dirs(base, other)
+    assert "parse_failure_rate" not in c.rates["closed_loop"] and "parse_failure_rate" in c.rates["open_loop"]
+    m = c.continuous["closed_loop"]["parse_failure_rate"]
+    assert m.difference == pytest.approx(0.125 * 14 / 40)
