@@ -22,7 +22,7 @@ import zenoh  # noqa: E402
 
 from magnified.config import TransportConfig  # noqa: E402
 from magnified.io.rollout import RolloutLimits, decode_rollouts, encode_rollouts  # noqa: E402
-from magnified.io.rollout_example import example_rollout
+from magnified.io.rollout_example import example_rollout  # noqa: E402
 from magnified.transport.endpoints import ActorEndpoint, LearnerEndpoint  # noqa: E402
 from magnified.transport.session import open_session
 from magnified.config import load_config
