@@ -21,7 +21,7 @@ from magnified.io.rollout import RolloutData
 from magnified.metrics.planning import PlanCosts
 from magnified.policy.base import PlanResult
 from magnified.policy.planner import ModelPlanner
-from magnified.rl.alternatives import IntegerTokens, executed_alternatives
+from magnified.rl.alternatives import executed_alternatives, integer_tokens
 from magnified.rl.rewards import Reward, waypoint_costs
 from magnified.rl.scoring import ScoredPlan, collect_rollouts, steps_per_waypoint, to_rollout
 from magnified.types.route import with_route
@@ -136,7 +136,7 @@ def drive_and_score(world: World, planner, reward: Reward, settings: EvalSetting
                 on_plan=lambda step, obs, results: seen.append((step, obs, results)))
     h, s, out = settings.horizon_steps, steps_per_waypoint(cfg), []
     spans = [(step, min(settings.replan_every, h - step)) for step, _, _ in seen]
-    table = IntegerTokens(planner.tokenizer) if cfg.rl.counterfactual > 0 else None
+    table = integer_tokens(planner.tokenizer) if cfg.rl.counterfactual > 0 else None
     for i in range(len(seen[0][1]) if seen else 0):
         ego_xy, costs = world.executed(i)  # (H, 2) world frame; (1, H) on the executed states
         boxes = None if table is None else world.agent_boxes(i)

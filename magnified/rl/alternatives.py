@@ -68,6 +68,14 @@ class IntegerTokens:
         return np.asarray(ids, np.int64), np.asarray(values, np.float64)
 
 
+def integer_tokens(tokenizer) -> IntegerTokens:
+    """The tokenizer's IntegerTokens, built once (a vocabulary scan) and kept on the tokenizer."""
+    table = tokenizer.__dict__.get("_integer_tokens")
+    if table is None:
+        table = tokenizer.__dict__["_integer_tokens"] = IntegerTokens(tokenizer)
+    return table
+
+
 def integer_positions(tokens: np.ndarray, ends: np.ndarray, table: IntegerTokens) -> np.ndarray:
     """(K, 2) int64: the output positions of waypoint k's x and y integer tokens, -1 where its span (end[k-1],
     end[k]] does not hold exactly one plain and one comma integer token, in that order."""

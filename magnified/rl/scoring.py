@@ -8,7 +8,7 @@ import numpy as np
 from magnified.config import Config
 from magnified.metrics.planning import PlanCosts, score_plans
 from magnified.policy.base import PlanResult
-from magnified.rl.alternatives import Alternatives, IntegerTokens, alternatives
+from magnified.rl.alternatives import Alternatives, alternatives, integer_tokens
 from magnified.rl.rewards import Reward, waypoint_costs
 from magnified.io.rollout import RolloutData
 from magnified.types.scene import Scene
@@ -102,7 +102,7 @@ def collect_rollouts(planner, reward: Reward, scenes: list[Scene], *, samples_pe
                          samples=samples_per_scene)  # each scene encoded once for its group
     egos = [s for s in scenes for _ in range(samples_per_scene)]
     cfg = planner.cfg
-    table = IntegerTokens(planner.tokenizer) if cfg.rl.counterfactual > 0 else None
+    table = integer_tokens(planner.tokenizer) if cfg.rl.counterfactual > 0 else None
     out = []
     for i, (s, p) in enumerate(zip(egos, plans)):
         scored = score_plan(s, p, cfg, reward)

@@ -85,3 +85,10 @@ def test_no_alternatives_without_a_radius():
     scene = straight_road_scene().in_ego_frame()
     plan = text_plan(np.column_stack([5.0 * np.arange(1, 9), np.zeros(8)]))
     assert alternatives(scene, plan, Reward(), TABLE, 0.0).positions.shape == (0,)
+
+
+def test_the_table_is_built_once_per_tokenizer():
+    from magnified.rl.alternatives import integer_tokens
+
+    tok = BuiltinTokenizer()
+    assert integer_tokens(tok) is integer_tokens(tok) and integer_tokens(tok).of_id == TABLE.of_id
