@@ -80,12 +80,19 @@ def test_policy_gradient_sign_and_scale():
     assert logits.grad[0, 0, 0] < 0 < logits.grad[1, 0, 0]
 
 
-def test_pg_mask_leaves_tokens_out_of_the_policy_gradient_only():
-    torch.manual_seed(0)
+def two_plans(seed: int):
+    """Two 3-token plans over a 4-token vocabulary: logits, reference logits, actions, rewards, mask, and
+    rl_loss settings with no value term and no whitening."""
+    torch.manual_seed(seed)
     logits, ref = torch.randn(2, 3, 4, requires_grad=True), torch.randn(2, 3, 4)
     actions = torch.tensor([[0, 1, 2], [3, 2, 1]])
     rewards, mask = torch.tensor([[0.0, -1.0, 0.0], [0.0, 0.0, -2.0]]), torch.ones(2, 3, dtype=torch.bool)
     kw = dict(alpha=0.5, value_coef=0.0, baseline="value", advantage_norm="none")
+    return logits, ref, actions, rewards, mask, kw
+
+
+def test_pg_mask_leaves_tokens_out_of_the_policy_gradient_only():
+    logits, ref, actions, rewards, mask, kw = two_plans(0)
     full = rl_loss(logits, ref, torch.zeros(2, 3), actions, rewards, mask, **kw)
     keep = torch.tensor([[True, False, True], [False, True, True]])
     part = rl_loss(logits, ref, torch.zeros(2, 3), actions, rewards, mask, pg_mask=keep, **kw)
@@ -147,11 +154,7 @@ def test_counterfactual_rows_are_the_expected_gain_over_each_positions_alternati
 
 
 def test_the_counterfactual_term_adds_to_the_policy_gradient_and_vanishes_without_reward_changes():
-    torch.manual_seed(2)
-    logits, ref = torch.randn(2, 3, 4, requires_grad=True), torch.randn(2, 3, 4)
-    actions = torch.tensor([[0, 1, 2], [3, 2, 1]])
-    rewards, mask = torch.tensor([[0.0, -1.0, 0.0], [0.0, 0.0, -2.0]]), torch.ones(2, 3, dtype=torch.bool)
-    kw = dict(alpha=0.5, value_coef=0.0, baseline="value", advantage_norm="none")
+    logits, ref, actions, rewards, mask, kw = two_plans(2)
     alts = (torch.tensor([[0, 0], [1, 1]]), torch.tensor([[0, 3], [2, 1]]), torch.tensor([[0.0, -1.0], [0.0, 0.5]]),
             torch.ones(2, 2, dtype=torch.bool))
     plain = rl_loss(logits, ref, torch.zeros(2, 3), actions, rewards, mask, **kw)
