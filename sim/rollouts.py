@@ -13,6 +13,7 @@ group baseline); later re-plans are groups of one, unless actor.branching forks 
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -22,10 +23,10 @@ from magnified.metrics.planning import PlanCosts
 from magnified.policy.base import PlanResult
 from magnified.policy.planner import ModelPlanner
 from magnified.rl.alternatives import executed_alternatives, integer_tokens
-from magnified.rl.rewards import Reward, waypoint_costs
+from magnified.rl.rewards import Reward, WaypointCosts, waypoint_costs
 from magnified.rl.scoring import ScoredPlan, collect_rollouts, steps_per_waypoint, to_rollout
 from magnified.types.route import with_route
-from magnified.types.scene import Scene
+from magnified.types.scene import Route, Scene
 from sim import simulator
 from sim.eval.closed_loop import EvalSettings, LogReplayWorld, Timing, World, call_planner, plan_to_world, replan_loop
 from sim.eval.samples import sampling_planner
@@ -47,19 +48,44 @@ def segment_costs(costs: PlanCosts, start: int, num_waypoints: int, s: int) -> P
     return PlanCosts(**{f.name: getattr(costs, f.name)[:, sl] for f in dataclasses.fields(PlanCosts)})
 
 
-def segment_reward(costs: PlanCosts, start: int, executed: int, reward: Reward, s: int) -> float:
+@dataclass(frozen=True)
+class Drive:
+    """What one drive executed, world frame: path (H + 1, 2) [m] the ego's positions at steps 0..H (step 0: the
+    start), costs (1, H) at steps 1..H against the other agents as simulated, and the route its progress term is
+    measured along (one with under two valid points gives no progress)."""
+
+    path: np.ndarray
+    costs: PlanCosts
+    route: Route
+    dt: float
+
+    @classmethod
+    def of(cls, world: World, i: int, start: Scene, dt: float) -> Drive:
+        """Drive i of `world`, whose observation at step 0 was `start`."""
+        ego_xy, costs = world.executed(i)
+        return cls(np.concatenate([start.sdc_xy[start.current_time_index][None], ego_xy]), costs,
+                   with_route(start).route, dt)
+
+    def waypoint_costs(self, start: int, num_waypoints: int, s: int) -> WaypointCosts:
+        """The costs of `num_waypoints` waypoints of `s` steps from step `start`, with the route progress made."""
+        return waypoint_costs(segment_costs(self.costs, start, num_waypoints, s), 0, s,
+                              plan_10hz=self.path[start + 1:start + 1 + num_waypoints * s], dt=self.dt,
+                              route_xy=self.route.xy, route_valid=self.route.valid, origin_xy=self.path[start])
+
+
+def segment_reward(drive: Drive, start: int, executed: int, reward: Reward, s: int) -> float:
     """The summed waypoint reward of the drive's `executed` steps from step `start` (a segment's C_r)."""
-    return float(reward.waypoint_rewards(waypoint_costs(segment_costs(costs, start, executed // s, s), 0, s)).total.sum())
+    return float(reward.waypoint_rewards(drive.waypoint_costs(start, executed // s, s)).total.sum())
 
 
-def score_segment(plan: PlanResult, costs: PlanCosts, start: int, executed: int, reward: Reward,
+def score_segment(plan: PlanResult, drive: Drive, start: int, executed: int, reward: Reward,
                   cfg: Config) -> ScoredPlan:
     """A plan's token rewards from the costs of its waypoints executed from step `start` for `executed`
     steps; terms["executed"] is their summed reward (the segment's C_r, without the parse penalty)."""
     s = steps_per_waypoint(cfg)
     num_exec = executed // s
-    seg = segment_costs(costs, start, num_exec, s)
-    wc = waypoint_costs(seg, 0, s)
+    wc = drive.waypoint_costs(start, num_exec, s)
+    seg = segment_costs(drive.costs, start, num_exec, s)
     terms = reward.waypoint_rewards(wc)
     k = plan.num_parsed
     kk = min(k, num_exec)  # executed waypoints the plan wrote
@@ -138,9 +164,9 @@ def drive_and_score(world: World, planner, reward: Reward, settings: EvalSetting
     spans = [(step, min(settings.replan_every, h - step)) for step, _, _ in seen]
     table = integer_tokens(planner.tokenizer) if cfg.rl.counterfactual > 0 else None
     for i in range(len(seen[0][1]) if seen else 0):
-        ego_xy, costs = world.executed(i)  # (H, 2) world frame; (1, H) on the executed states
+        drive = Drive.of(world, i, seen[0][1][i], 1.0 / settings.sim_hz)
         boxes = None if table is None else world.agent_boxes(i)
-        scored = [score_segment(results[i], costs, step, n, reward, cfg) for (_, _, results), (step, n)
+        scored = [score_segment(results[i], drive, step, n, reward, cfg) for (_, _, results), (step, n)
                   in zip(seen, spans)]
         togo = returns_to_go([p.terms["executed"] for p in scored], cfg.rl.gamma_replan)
         episode = f"{actor_id}:{batch_index}:{i // samples_per_scene}:{i % samples_per_scene}"
@@ -154,7 +180,7 @@ def drive_and_score(world: World, planner, reward: Reward, settings: EvalSetting
                                  group_id=(f"{actor_id}:{batch_index}:{i // samples_per_scene}" if r == 0
                                            else f"{episode}:{r}"), alts=alts)
             out.append(dataclasses.replace(rollout, mode="closed_loop", episode_id=episode, replan_index=r,
-                                           executed_xy=scene.ego_frame().to_local(ego_xy[step:step + n])))
+                                           executed_xy=scene.ego_frame().to_local(drive.path[step + 1:step + 1 + n])))
     return out
 
 
@@ -184,7 +210,8 @@ def collect_branched_rollouts(planner: ModelPlanner, reward: Reward, scenes: lis
     sampler, median = sampling_planner(planner), median_planner(planner)
     timing = timing or Timing()
     K, h, k, s = samples_per_scene, settings.horizon_steps, settings.replan_every, steps_per_waypoint(cfg)
-    spine = LogReplayWorld([with_route(sc) for sc in scenes], settings)
+    starts = [with_route(sc) for sc in scenes]
+    spine = LogReplayWorld(starts, settings)
     base_seed = seed * 1_000_003 + batch_index
     out = []
     for r, step in enumerate(range(0, h, k)):
@@ -197,10 +224,10 @@ def collect_branched_rollouts(planner: ModelPlanner, reward: Reward, scenes: lis
         replan_loop(branches, median, settings, timing, base_seed + 104_729 * (r + 1), start=step + n)
         for i, plan in enumerate(results):
             b = i // K
-            ego_xy, costs = branches.executed(i)  # (H, 2) world frame; (1, H) on the executed states
-            later = [segment_reward(costs, t, min(k, h - t), reward, s) for t in range(step + n, h, k)]
+            drive = Drive.of(branches, i, starts[b], 1.0 / settings.sim_hz)
+            later = [segment_reward(drive, t, min(k, h - t), reward, s) for t in range(step + n, h, k)]
             g = returns_to_go([0.0, *later], cfg.rl.gamma_replan)[0]
-            scored = with_return_to_go(score_segment(plan, costs, step, n, reward, cfg), plan, g, n // s,
+            scored = with_return_to_go(score_segment(plan, drive, step, n, reward, cfg), plan, g, n // s,
                                        reward.cfg.level)
             scene = obs[b]
             group = f"{actor_id}:{batch_index}:{b}" + (f":r{r}" if r else "")
@@ -208,7 +235,7 @@ def collect_branched_rollouts(planner: ModelPlanner, reward: Reward, scenes: lis
                                  policy_version=policy_version, seed=seed, group_id=group)
             out.append(dataclasses.replace(rollout, mode="closed_loop", episode_id=f"{actor_id}:{batch_index}:{b}",
                                            replan_index=r,
-                                           executed_xy=scene.ego_frame().to_local(ego_xy[step:step + n])))
+                                           executed_xy=scene.ego_frame().to_local(drive.path[step + 1:step + 1 + n])))
     return out
 
 

@@ -45,7 +45,9 @@ def score_plan(scene: Scene, plan: PlanResult, cfg: Config, reward: Reward) -> S
     xy10 = upsample(plan.xy, cfg.trajectory.output_hz, cfg.trajectory.sim_hz)  # (T, 2)
     valid10 = np.arange(len(xy10)) < plan.num_parsed * s  # (T,) only parsed waypoints are scored
     costs = score_plans(scene, xy10[None], plan_valid=valid10[None])
-    wc = waypoint_costs(costs, 0, s, plan_10hz=xy10)
+    route = scene.route  # the progress term's route, in the scene's (ego) frame
+    wc = waypoint_costs(costs, 0, s, plan_10hz=xy10, route_xy=None if route is None else route.xy,
+                        route_valid=None if route is None else route.valid)
     terms = reward.waypoint_rewards(wc)
     k = plan.num_parsed
     missing = cfg.trajectory.num_waypoints - k

@@ -171,3 +171,18 @@ def test_highway_closed_loop_drives_live_episodes_against_their_traffic():
         # the executed waypoints' alternatives, priced against highway-env's traffic as it drove
         assert len(r.alt_positions) and r.alt_positions.max() <= r.waypoint_token_ends[1]
     assert any((r.alt_reward_deltas < 0).any() for r in rollouts)  # a lane's width off: the next car or the edge
+
+
+@pytest.mark.parametrize("branching", [False, True])
+def test_the_progress_term_pays_each_segment_the_route_it_drove(planner, branching):
+    cfg = dataclasses.replace(planner.cfg, reward=dataclasses.replace(planner.cfg.reward, progress=0.1),
+                              actor=dataclasses.replace(planner.cfg.actor, branching=branching, samples_per_scene=2))
+    scene = straight_road_scene(yaw=-0.4, origin=(5.0, 8.0))  # world frame: the route is kept there
+    rollouts = collect(ModelPlanner(planner.policy, planner.tokenizer, cfg), Reward(cfg.reward), [scene], cfg,
+                       run="r", actor_id="a0", policy_version=0, seed=1)
+    assert len(rollouts) == 2 * 8
+    for r in rollouts:  # 10 m/s for the 1 s of each segment; the median continuations drive on the same way
+        assert r.reward_terms["progress"] == pytest.approx(1.0, rel=1e-3)
+        assert r.reward_terms["executed"] == pytest.approx(1.0, rel=1e-3)
+        later = 7 - r.replan_index
+        assert r.reward_terms["return_to_go"] == pytest.approx(sum(0.5 ** j for j in range(1, later + 1)), rel=1e-3)
