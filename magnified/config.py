@@ -147,7 +147,8 @@ class RLConfig(Section):
                                  "weights use it too", gt=0)
     importance_clip: float = _f(0.0, "truncate importance weights pi/mu at this value; 0 disables them", ge=0)
     baseline: str = _f("value", "advantage baseline: value (the learned V(s_t), the paper's) | group (leave-one-out "
-                                "over the plans of one scene, per waypoint)", choices=("value", "group"))
+                                "over the plans of one scene, per waypoint) | group_value (group, and V(s_t) for a plan "
+                                "alone in its group: a closed-loop re-plan)", choices=("value", "group", "group_value"))
     advantage_norm: str = _f("batch", "advantage normalisation: batch (whiten over the batch's tokens, the paper's) | "
                                       "none | group (divide by each group's std; needs baseline = group)",
                              choices=("batch", "none", "group"))

@@ -134,12 +134,15 @@ def advantages(returns: torch.Tensor, values: torch.Tensor, mask: torch.Tensor, 
                waypoint_ends: torch.Tensor | None, waypoint_ends_valid: torch.Tensor | None, *, baseline: str,
                advantage_norm: str) -> tuple[torch.Tensor, torch.Tensor]:
     """(raw, normalised) advantages (B, L) from returns-to-go and detached values (B, L) (see rl_loss)."""
-    if baseline == "group":
+    if baseline in ("group", "group_value"):
         adv_raw = group_advantages(returns, mask, group, waypoint_ends, waypoint_ends_valid)  # (B, L)
+        if baseline == "group_value":  # a plan alone in the batch's group (a closed-loop re-plan) takes V(s_t)
+            alone = (group[:, None] == group[None, :]).sum(-1) == 1  # (B,)
+            adv_raw = torch.where(alone[:, None], (returns - values) * mask.float(), adv_raw)
     elif baseline == "value":
         adv_raw = (returns - values) * mask.float()  # (B, L)
     else:
-        raise ValueError(f"unknown baseline {baseline!r}: use value or group")
+        raise ValueError(f"unknown baseline {baseline!r}: use value, group or group_value")
     if advantage_norm == "batch":
         adv = normalise(adv_raw, mask)  # (B, L)
     elif advantage_norm == "group":
@@ -211,7 +214,8 @@ def rl_loss(
     temperature: rl.temperature; the log-probs, the KL and the importance weights are those of pi / T and
     pi_ref / T, the distributions the actors sample from
     baseline: value (A = Q - V) | group (leave-one-out per waypoint over each group, magnified.rl.advantages;
-    needs group (B,), waypoint_ends (B, K), waypoint_ends_valid (B, K)); advantage_norm: batch | none | group
+    needs group (B,), waypoint_ends (B, K), waypoint_ends_valid (B, K)) | group_value (group, and A = Q - V for
+    a row alone in its group); advantage_norm: batch | none | group
     pg_mask (B, L) bool: the tokens the policy gradient acts on (default: all); the KL and value terms cover all
     counterfactual: weight of the closed-form expected policy gradient over the alternatives (positions, token
     ids, reward deltas, valid; each (B, M)), divided by the advantages' scale and added to the policy gradient

@@ -1,9 +1,9 @@
-"""Advantage estimators: the group leave-one-out baseline per waypoint, by hand and its invariants."""
+"""Advantage estimators: the group leave-one-out baseline per waypoint, by hand and its invariants, and group_value."""
 import pytest
 import torch
 
 from magnified.rl.advantages import group_advantages, group_normalise, informative_fraction, waypoint_of_token
-from magnified.rl.loss import rewards_to_go, rl_loss
+from magnified.rl.loss import advantages, rewards_to_go, rl_loss
 
 
 def _batch(rewards, ends, group):
@@ -77,3 +77,15 @@ def test_the_loss_gives_a_group_of_equal_plans_no_policy_gradient():
     assert float(value.pg) != 0.0
     with pytest.raises(ValueError):
         rl_loss(logits, logits.detach(), torch.zeros(b, l), actions, rewards, m, baseline="critic", **kw)
+
+
+def test_group_value_takes_the_value_baseline_only_for_a_plan_alone_in_its_group():
+    rewards = [[0, -1, 0, 0], [0, 0, 0, 0], [0, 0, -3, 0]]
+    r, m, g, e, ok = _batch(rewards, [[1, 3], [1, 3], [2]], [0, 0, 1])  # group 1: one plan (a closed-loop re-plan)
+    q = rewards_to_go(r, m, 1.0)
+    values = torch.tensor([[9.0, 9.0, 9.0, 9.0], [9.0, 9.0, 9.0, 9.0], [-1.0, -1.0, -1.0, 0.0]])
+    raw, _ = advantages(q, values, m, g, e, ok, baseline="group_value", advantage_norm="none")
+    group, _ = advantages(q, values, m, g, e, ok, baseline="group", advantage_norm="none")
+    torch.testing.assert_close(raw[:2], group[:2])  # the pair keeps the leave-one-out baseline, values unused
+    torch.testing.assert_close(raw[2], torch.tensor([-2.0, -2.0, -2.0, 0.0]))  # Q - V: -3 - (-1), then 0 - 0
+    assert torch.count_nonzero(group[2]) == 0  # which the group baseline leaves at zero
