@@ -4,7 +4,8 @@ plan sampled at every re-plan, and every plan becomes a rollout scored on what w
 
 For the plan made at re-plan r (step t_r), executed for n_r steps until the next re-plan:
 - the tokens of its waypoints driven before the next re-plan get those waypoints' costs (overlap and
-  off-road of the executed ego box against the agents as simulated);
+  off-road of the executed ego box against the agents as simulated; with reward.progress, the route arc
+  length the executed path gained);
 - the rest of the drive's cost comes back as the return to go G_r = sum_{j > r} gamma_replan^(j - r) C_j,
   where C_j is segment j's summed reward, added on the token of the plan's last executed waypoint.
 The plans made at t0 for the samples of one scene start from the same state, so they share a group id (the
