@@ -24,7 +24,7 @@ from magnified.metrics.planning import PlanCosts
 from magnified.policy.base import PlanResult
 from magnified.policy.planner import ModelPlanner
 from magnified.rl.alternatives import executed_alternatives, integer_tokens
-from magnified.rl.rewards import Reward, WaypointCosts, waypoint_costs
+from magnified.rl.rewards import PATH_TERMS, Reward, WaypointCosts, waypoint_costs
 from magnified.rl.scoring import ScoredPlan, collect_rollouts, steps_per_waypoint, to_rollout
 from magnified.types.route import with_route
 from magnified.types.scene import Route, Scene
@@ -67,16 +67,19 @@ class Drive:
         return cls(np.concatenate([start.sdc_xy[start.current_time_index][None], ego_xy]), costs,
                    with_route(start).route, dt)
 
-    def waypoint_costs(self, start: int, num_waypoints: int, s: int) -> WaypointCosts:
-        """The costs of `num_waypoints` waypoints of `s` steps from step `start`, with the route progress made."""
-        return waypoint_costs(segment_costs(self.costs, start, num_waypoints, s), 0, s,
-                              plan_10hz=self.path[start + 1:start + 1 + num_waypoints * s], dt=self.dt,
+    def waypoint_costs(self, start: int, num_waypoints: int, s: int, reward: Reward) -> WaypointCosts:
+        """The costs of `num_waypoints` waypoints of `s` steps from step `start`; the path's terms (route progress,
+        jerk, infeasibility) only when `reward` uses them."""
+        seg = segment_costs(self.costs, start, num_waypoints, s)
+        if not reward.uses(*PATH_TERMS):
+            return waypoint_costs(seg, 0, s)
+        return waypoint_costs(seg, 0, s, plan_10hz=self.path[start + 1:start + 1 + num_waypoints * s], dt=self.dt,
                               route_xy=self.route.xy, route_valid=self.route.valid, origin_xy=self.path[start])
 
 
 def segment_reward(drive: Drive, start: int, executed: int, reward: Reward, s: int) -> float:
     """The summed waypoint reward of the drive's `executed` steps from step `start` (a segment's C_r)."""
-    return float(reward.waypoint_rewards(drive.waypoint_costs(start, executed // s, s)).total.sum())
+    return float(reward.waypoint_rewards(drive.waypoint_costs(start, executed // s, s, reward)).total.sum())
 
 
 def score_segment(plan: PlanResult, drive: Drive, start: int, executed: int, reward: Reward,
@@ -85,7 +88,7 @@ def score_segment(plan: PlanResult, drive: Drive, start: int, executed: int, rew
     steps; terms["executed"] is their summed reward (the segment's C_r, without the parse penalty)."""
     s = steps_per_waypoint(cfg)
     num_exec = executed // s
-    wc = drive.waypoint_costs(start, num_exec, s)
+    wc = drive.waypoint_costs(start, num_exec, s, reward)
     seg = segment_costs(drive.costs, start, num_exec, s)
     terms = reward.waypoint_rewards(wc)
     k = plan.num_parsed

@@ -70,6 +70,7 @@ register_term("offroad", lambda c: np.asarray(c.offroad, np.float64))
 register_term("comfort", lambda c: np.abs(_need(c, "jerk")))
 register_term("progress", lambda c: -_need(c, "progress"))  # progress is a reward: negative cost
 register_term("infeasibility", lambda c: _need(c, "infeasible"))
+PATH_TERMS = ("comfort", "progress", "infeasibility")  # the terms that need the plan's 10 Hz path
 
 
 def default_weights(cfg: RewardConfig) -> dict[str, float]:
@@ -90,6 +91,10 @@ class Reward:
         # reward.scale multiplies every weight and the parse-failure penalty: 0 leaves no reward at all.
         self.weights = {name: float(v) * self.cfg.scale for name, v in w.items() if v * self.cfg.scale != 0.0}
         self.parse_failure_penalty = float(self.cfg.parse_failure_penalty) * self.cfg.scale
+
+    def uses(self, *names: str) -> bool:
+        """Whether any of the named terms is on (its costs are worth computing)."""
+        return any(name in self.weights for name in names)
 
     def waypoint_rewards(self, costs: WaypointCosts) -> RewardTerms:
         """Reward per waypoint (N,), 0 at invalid waypoints, with each term's share for logging."""

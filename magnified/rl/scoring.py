@@ -9,7 +9,7 @@ from magnified.config import Config
 from magnified.metrics.planning import PlanCosts, score_plans
 from magnified.policy.base import PlanResult
 from magnified.rl.alternatives import Alternatives, alternatives, integer_tokens
-from magnified.rl.rewards import Reward, waypoint_costs
+from magnified.rl.rewards import PATH_TERMS, Reward, waypoint_costs
 from magnified.io.rollout import RolloutData
 from magnified.types.scene import Scene
 from magnified.inputs.codec import upsample
@@ -45,9 +45,9 @@ def score_plan(scene: Scene, plan: PlanResult, cfg: Config, reward: Reward) -> S
     xy10 = upsample(plan.xy, cfg.trajectory.output_hz, cfg.trajectory.sim_hz)  # (T, 2)
     valid10 = np.arange(len(xy10)) < plan.num_parsed * s  # (T,) only parsed waypoints are scored
     costs = score_plans(scene, xy10[None], plan_valid=valid10[None])
-    route = scene.route  # the progress term's route, in the scene's (ego) frame
-    wc = waypoint_costs(costs, 0, s, plan_10hz=xy10, route_xy=None if route is None else route.xy,
-                        route_valid=None if route is None else route.valid)
+    route = scene.route if reward.uses("progress") else None  # in the scene's (ego) frame
+    wc = waypoint_costs(costs, 0, s, plan_10hz=xy10 if reward.uses(*PATH_TERMS) else None,
+                        route_xy=None if route is None else route.xy, route_valid=None if route is None else route.valid)
     terms = reward.waypoint_rewards(wc)
     k = plan.num_parsed
     missing = cfg.trajectory.num_waypoints - k
