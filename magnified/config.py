@@ -123,6 +123,11 @@ class RewardConfig(Section):
     comfort: float = _f(0.0, "weight of the jerk comfort term (off by default)", ge=0)
     progress: float = _f(0.0, "weight of the route-progress term (off by default)", ge=0)
     infeasibility: float = _f(0.0, "weight of the kinematic-infeasibility term (off by default)", ge=0)
+    near_edge: float = _f(0.0, "weight of the near-miss cost to road edges: 1 - clearance / near_m per waypoint, "
+                               "clipped to [0, 1] (off by default)", ge=0)
+    near_agent: float = _f(0.0, "weight of the near-miss cost to other agents' boxes, as near_edge (off by default)",
+                           ge=0)
+    near_m: float = _f(1.0, "the near-miss margin [m]: a clearance under it costs, linearly up to 1 at contact", gt=0)
     scale: float = _f(1.0, "multiplies every reward and penalty; 0 is the no-reward control (the same update, no "
                            "signal)", ge=0)
     shuffle: bool = _f(False, "the shuffled-reward control: the learner permutes each batch's per-plan token rewards "

@@ -67,6 +67,12 @@ def box_frames(corners: np.ndarray) -> np.ndarray:
 def _depths_exceed(a, b, eps: float) -> np.ndarray:
     """The separating-axis test on two frames given as 6 broadcasting arrays each (box_frames fields):
     whether the overlap depth on each of the four axes (each box's length and width direction) exceeds eps."""
+    return _min_depth(a, b) > eps
+
+
+def _min_depth(a, b) -> np.ndarray:
+    """The smallest overlap depth [m] of two frames (6 broadcasting arrays each) over the four separating axes:
+    positive when they interpenetrate, minus their separation along the best separating axis otherwise."""
     ax, ay, aux, auy, al, aw = a
     bx, by, bux, buy, bl, bw = b
     dx, dy = bx - ax, by - ay
@@ -75,8 +81,22 @@ def _depths_exceed(a, b, eps: float) -> np.ndarray:
     depth = al + bl * c + bw * s - np.abs(dx * aux + dy * auy)
     depth = np.minimum(depth, aw + bl * s + bw * c - np.abs(aux * dy - auy * dx))
     depth = np.minimum(depth, bl + al * c + aw * s - np.abs(dx * bux + dy * buy))
-    depth = np.minimum(depth, bw + al * s + aw * c - np.abs(bux * dy - buy * dx))
-    return depth > eps
+    return np.minimum(depth, bw + al * s + aw * c - np.abs(bux * dy - buy * dx))
+
+
+def box_gaps(ego_corners: np.ndarray, agent_corners: np.ndarray, agent_valid: np.ndarray) -> np.ndarray:
+    """The ego's clearance to the nearest other box at each step: (K, T) float64 [m], from ego corners (K, T, 4, 2)
+    and the agents' (A, T, 4, 2) with valid (A, T). The clearance is the boxes' separation along their best
+    separating axis (the distance itself when the nearest features face each other, never more than it), negative
+    by the overlap depth when they interpenetrate, +inf with no valid agent with an area at that step."""
+    fe = box_frames(ego_corners)[:, :, None]  # (K, T, 1, 6)
+    fa = np.swapaxes(box_frames(agent_corners), 0, 1)[None]  # (1, T, A, 6)
+    if fa.shape[2] == 0:
+        return np.full(fe.shape[:2], np.inf)
+    with np.errstate(invalid="ignore"):
+        gap = -_min_depth([fe[..., i] for i in range(6)], [fa[..., i] for i in range(6)])  # (K, T, A)
+    usable = np.swapaxes(np.asarray(agent_valid, bool), 0, 1)[None] & (fa[..., 4] > 0) & ~np.isnan(gap)
+    return np.where(usable, gap, np.inf).min(-1)
 
 
 def frames_overlap(fa: np.ndarray, fb: np.ndarray, eps: float = OVERLAP_EPS_M) -> np.ndarray:

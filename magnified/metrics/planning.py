@@ -7,7 +7,7 @@ from typing import Iterable, Mapping
 import numpy as np
 
 from magnified.metrics.edges import EdgeIndex, signed_distance_to_edges
-from magnified.metrics.geometry import box_corners, frame_rows, overlapping_pairs, plan_headings
+from magnified.metrics.geometry import box_corners, box_gaps, frame_rows, overlapping_pairs, plan_headings
 from magnified.metrics.kinematics import kinematic_infeasibility
 from magnified.metrics.masked import Masked
 from magnified.types.roadgraph import FeatureKind, Roadgraph
@@ -82,15 +82,22 @@ def offroad(ego_corners: np.ndarray, edge_segments: np.ndarray | EdgeIndex | Non
     EdgeIndex of them (road_edge_index) to reuse across calls. With no road edges (none, or None)
     the value is False and invalid everywhere.
     """
+    outside = edge_outside(ego_corners, edge_segments)
+    return Masked(outside.value > OFFROAD_EPS_M, outside.valid)
+
+
+def edge_outside(ego_corners: np.ndarray, edge_segments: np.ndarray | EdgeIndex | None) -> Masked:
+    """How far the ego's outermost corner is on the off-road side of its nearest road edge, (...) float64 [m]:
+    negative on the road (minus the clearance to the edge), from corners (..., 4, 2) and road edges as for offroad;
+    -inf and invalid everywhere with no road edges."""
     corners = np.asarray(ego_corners, np.float64)
     shape = corners.shape[:-2]
     edges = edge_segments
     if not isinstance(edges, EdgeIndex):
         edges = np.zeros((0, 2, 2)) if edges is None else np.asarray(edges, np.float64).reshape(-1, 2, 2)
         if len(edges) == 0:
-            return Masked(np.zeros(shape, bool), np.zeros(shape, bool))
-    sd = signed_distance_to_edges(corners, edges)  # (..., 4)
-    return Masked((sd > OFFROAD_EPS_M).any(-1), np.ones(shape, bool))
+            return Masked(np.full(shape, -np.inf), np.zeros(shape, bool))
+    return Masked(signed_distance_to_edges(corners, edges).max(-1), np.ones(shape, bool))  # (...) over the corners
 
 
 # ----------------------------------------------------------------------------- displacement
@@ -194,6 +201,10 @@ class PlanCosts:
     valid          (K, T) bool, the plan step exists (c_t and I_t are meaningless elsewhere)
     offroad_valid  (K, T) bool, valid and the scene has road edges
     heading        (K, T) float64 [rad], the ego heading used for its box (plan tangent)
+    edge_clearance (K, T) float64 [m], how far the ego box stays inside the road edges (negative: off-road by that
+                   much; +inf where not offroad_valid)
+    agent_clearance (K, T) float64 [m], the ego box's clearance to the nearest other agent's box (box_gaps;
+                   negative: overlapping; +inf with none or where not valid)
     """
 
     overlap: np.ndarray
@@ -201,10 +212,12 @@ class PlanCosts:
     valid: np.ndarray
     offroad_valid: np.ndarray
     heading: np.ndarray
+    edge_clearance: np.ndarray
+    agent_clearance: np.ndarray
 
     def validate(self) -> None:
         k, t = self.overlap.shape
-        for name in ("offroad", "valid", "offroad_valid", "heading"):
+        for name in ("offroad", "valid", "offroad_valid", "heading", "edge_clearance", "agent_clearance"):
             if getattr(self, name).shape != (k, t):
                 raise ValueError(f"PlanCosts.{name} must be {(k, t)}, got {getattr(self, name).shape}")
 
@@ -220,9 +233,11 @@ def score_plans_against(ego_xy: np.ndarray, ego_heading: np.ndarray, ego_size: t
     valid = np.ones((k, t), bool) if ego_valid is None else np.asarray(ego_valid, bool)
     corners = box_corners(ego_xy[..., 0], ego_xy[..., 1], ego_heading, ego_size[0], ego_size[1])  # (K, T, 4, 2)
     counts = overlap_counts(corners, agent_corners, agent_valid)  # (K, T)
-    off, off_ok = offroad(corners, edge_segments)  # (K, T)
-    return PlanCosts(overlap=np.where(valid, counts, 0).astype(np.int32), offroad=off & valid, valid=valid,
-                     offroad_valid=off_ok & valid, heading=np.asarray(ego_heading, np.float64))
+    outside, off_ok = edge_outside(corners, edge_segments)  # (K, T)
+    gaps = box_gaps(corners, agent_corners, agent_valid)  # (K, T)
+    return PlanCosts(overlap=np.where(valid, counts, 0).astype(np.int32), offroad=(outside > OFFROAD_EPS_M) & valid,
+                     valid=valid, offroad_valid=off_ok & valid, heading=np.asarray(ego_heading, np.float64),
+                     edge_clearance=np.where(off_ok & valid, -outside, np.inf), agent_clearance=np.where(valid, gaps, np.inf))
 
 
 def scene_agents(scene: Scene, num_steps: int) -> tuple[np.ndarray, np.ndarray]:

@@ -89,11 +89,6 @@ def integer_positions(tokens: np.ndarray, ends: np.ndarray, table: IntegerTokens
     return out
 
 
-def point_rewards(reward: Reward, overlap: np.ndarray, offroad: np.ndarray) -> np.ndarray:
-    """The overlap and off-road terms of the reward at single steps: -w_overlap c - w_offroad I, any shape."""
-    return -(reward.weights.get("overlap", 0.0) * overlap + reward.weights.get("offroad", 0.0) * offroad)
-
-
 def alternatives_against(plan: PlanResult, num_waypoints: int, ego_size: tuple[float, float], agent_corners: np.ndarray,
                          agent_valid: np.ndarray, edges, reward: Reward, table: IntegerTokens, radius: float,
                          hz: float = 10.0, frame: Frame = Frame()) -> Alternatives:
@@ -125,7 +120,7 @@ def alternatives_against(plan: PlanResult, num_waypoints: int, ego_size: tuple[f
     heading = plan_headings(upsample(np.asarray(plan.xy, np.float64), plan.hz, hz)[None], 0.0)[0, steps]  # (K,)
     scored = score_plans_against(frame.to_world(xy), np.repeat(heading[None] + frame.yaw, 2 * c + 1, 0), ego_size,
                                  agent_corners[:, :k], agent_valid[:, :k], edges, ok)
-    r = point_rewards(reward, scored.overlap, scored.offroad & scored.offroad_valid)  # (2C + 1, K)
+    r = reward.step_rewards(scored)  # (2C + 1, K)
     delta = r - r[-1:]
     positions, token_ids, deltas = [], [], []
     for w, d, pos, ids, values in rows:

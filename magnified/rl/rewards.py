@@ -26,6 +26,8 @@ class WaypointCosts:
     jerk        (N,) float [m/s^3], |jerk| of the waypoint sequence at its own rate, or None
     progress    (N,) float [m], route arc length gained over the window, or None
     infeasible  (N,) bool, any kinematically infeasible step in the window, or None
+    edge_clearance, agent_clearance (N,) float [m], the least clearance to a road edge / another agent's box over
+                the window (PlanCosts; negative: off-road / overlapping, +inf: nothing to clear), or None
     """
 
     overlap: np.ndarray
@@ -34,6 +36,8 @@ class WaypointCosts:
     jerk: np.ndarray | None = None
     progress: np.ndarray | None = None
     infeasible: np.ndarray | None = None
+    edge_clearance: np.ndarray | None = None
+    agent_clearance: np.ndarray | None = None
 
     @property
     def num_waypoints(self) -> int:
@@ -55,28 +59,39 @@ def _need(costs: WaypointCosts, name: str) -> np.ndarray:
     return np.asarray(v, np.float64)
 
 
-# Each term maps costs to a per-waypoint COST (N,); the reward adds -weight * cost.
-TERMS: dict[str, Callable[[WaypointCosts], np.ndarray]] = {}
+def nearness(clearance: np.ndarray, margin_m: float) -> np.ndarray:
+    """The near-miss cost of a clearance [m]: 1 - clearance / margin, clipped to [0, 1] (1 at contact and past it,
+    0 from the margin on); 0 where the clearance is unknown (NaN)."""
+    with np.errstate(invalid="ignore"):
+        x = 1.0 - np.asarray(clearance, np.float64) / margin_m
+    return np.clip(np.nan_to_num(x, nan=0.0), 0.0, 1.0)
 
 
-def register_term(name: str, fn: Callable[[WaypointCosts], np.ndarray]) -> None:
+# Each term maps costs (and the reward's config) to a per-waypoint COST (N,); the reward adds -weight * cost.
+TERMS: dict[str, Callable[[WaypointCosts, RewardConfig], np.ndarray]] = {}
+
+
+def register_term(name: str, fn: Callable[[WaypointCosts, RewardConfig], np.ndarray]) -> None:
     if name in TERMS:
         raise RewardError(f"reward term {name!r} is already registered")
     TERMS[name] = fn
 
 
-register_term("overlap", lambda c: np.asarray(c.overlap, np.float64))
-register_term("offroad", lambda c: np.asarray(c.offroad, np.float64))
-register_term("comfort", lambda c: np.abs(_need(c, "jerk")))
-register_term("progress", lambda c: -_need(c, "progress"))  # progress is a reward: negative cost
-register_term("infeasibility", lambda c: _need(c, "infeasible"))
+register_term("overlap", lambda c, cfg: np.asarray(c.overlap, np.float64))
+register_term("offroad", lambda c, cfg: np.asarray(c.offroad, np.float64))
+register_term("comfort", lambda c, cfg: np.abs(_need(c, "jerk")))
+register_term("progress", lambda c, cfg: -_need(c, "progress"))  # progress is a reward: negative cost
+register_term("infeasibility", lambda c, cfg: _need(c, "infeasible"))
+register_term("near_edge", lambda c, cfg: nearness(_need(c, "edge_clearance"), cfg.near_m))
+register_term("near_agent", lambda c, cfg: nearness(_need(c, "agent_clearance"), cfg.near_m))
 PATH_TERMS = ("comfort", "progress", "infeasibility")  # the terms that need the plan's 10 Hz path
 
 
 def default_weights(cfg: RewardConfig) -> dict[str, float]:
     """Term weights from the config: r_t = -(1-w_o) c_t - w_o I_t, plus the optional terms."""
     return {"overlap": 1.0 - cfg.w_o, "offroad": cfg.w_o, "comfort": cfg.comfort,
-            "progress": cfg.progress, "infeasibility": cfg.infeasibility}
+            "progress": cfg.progress, "infeasibility": cfg.infeasibility, "near_edge": cfg.near_edge,
+            "near_agent": cfg.near_agent}
 
 
 class Reward:
@@ -96,10 +111,18 @@ class Reward:
         """Whether any of the named terms is on (its costs are worth computing)."""
         return any(name in self.weights for name in names)
 
+    def step_rewards(self, costs: PlanCosts) -> np.ndarray:
+        """The reward of the box alone at each step of `costs` (K, T): the overlap, off-road and near-miss terms, the
+        ones a single waypoint's position sets (what the counterfactual alternatives are priced by)."""
+        w = self.weights.get
+        return -(w("overlap", 0.0) * costs.overlap + w("offroad", 0.0) * (costs.offroad & costs.offroad_valid)
+                 + w("near_edge", 0.0) * nearness(costs.edge_clearance, self.cfg.near_m)
+                 + w("near_agent", 0.0) * nearness(costs.agent_clearance, self.cfg.near_m))
+
     def waypoint_rewards(self, costs: WaypointCosts) -> RewardTerms:
         """Reward per waypoint (N,), 0 at invalid waypoints, with each term's share for logging."""
         valid = np.asarray(costs.valid, bool)
-        terms = {name: np.where(valid, -w * TERMS[name](costs), 0.0).astype(np.float32)
+        terms = {name: np.where(valid, -w * TERMS[name](costs, self.cfg), 0.0).astype(np.float32)
                  for name, w in self.weights.items()}
         total = np.sum(list(terms.values()), axis=0) if terms else np.zeros(valid.shape)
         return RewardTerms(total=np.asarray(total, np.float32), terms=terms)
@@ -158,7 +181,9 @@ def waypoint_costs(costs: PlanCosts, row: int, steps_per_waypoint: int, plan_10h
             progress = np.diff(arc) if ok.all() else np.zeros(len(arc) - 1)
     return WaypointCosts(overlap=per_waypoint(costs.overlap[row], s).astype(np.int32),
                          offroad=per_waypoint(costs.offroad[row] & costs.offroad_valid[row], s), valid=valid,
-                         jerk=jerk, progress=progress, infeasible=infeasible)
+                         jerk=jerk, progress=progress, infeasible=infeasible,
+                         edge_clearance=-per_waypoint(-costs.edge_clearance[row], s),
+                         agent_clearance=-per_waypoint(-costs.agent_clearance[row], s))
 
 
 # ----------------------------------------------------------------------------- tokens

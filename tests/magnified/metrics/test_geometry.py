@@ -5,7 +5,7 @@ import shapely
 
 from magnified.metrics import edges, geometry
 from magnified.metrics.edges import EdgeIndex, signed_distance_to_edges
-from magnified.metrics.geometry import (box_corners, box_frames, boxes_overlap, frame_rows, frames_overlap, overlapping_pairs, plan_headings)
+from magnified.metrics.geometry import (box_corners, box_frames, box_gaps, boxes_overlap, frame_rows, frames_overlap, overlapping_pairs, plan_headings)
 from tests.fixtures import convex_polygon, ring_segments
 
 
@@ -161,3 +161,22 @@ def test_signed_distance_shapes_and_errors():
     np.testing.assert_allclose(sd, [[-2.0, 3.0]])  # left of the edge is the road: negative
     with pytest.raises(ValueError, match="no road-edge segments"):
         signed_distance_to_edges(np.zeros((3, 2)), np.zeros((0, 2, 2)))
+
+
+def test_box_gaps_bound_the_distance_and_equal_it_for_facing_boxes():
+    rng = np.random.default_rng(3)
+    ego = _random_boxes(rng, 400, 6.0).reshape(400, 1, 4, 2)  # (K, T = 1, 4, 2)
+    agent = _random_boxes(rng, 1, 6.0).reshape(1, 1, 4, 2)  # (A = 1, T = 1, 4, 2)
+    gaps = box_gaps(ego, agent, np.ones((1, 1), bool))[:, 0]  # (K,)
+    dist = shapely.distance(_polys(ego), _polys(agent)[0])
+    assert (gaps <= dist + 1e-9).all()  # the separating axis never overstates the clearance
+    np.testing.assert_array_equal(gaps < 0, boxes_overlap(ego[:, 0], agent[0, 0]))
+    side = box_corners(np.array([0.0, 0.0, 10.0]), np.array([3.7, -3.7, 0.0]), 0.0, 4.5, 2.0)  # beside, beside, ahead
+    ego0 = box_corners(0.0, 0.0, 0.0, 4.5, 2.0)[None, None]  # (1, 1, 4, 2)
+    agents = side[:, None]  # (3, 1, 4, 2)
+    assert box_gaps(ego0, agents, np.ones((3, 1), bool))[0, 0] == pytest.approx(1.7)  # the nearest: 3.7 - 2 m
+    assert box_gaps(ego0, agents, np.array([[False], [False], [True]]))[0, 0] == pytest.approx(5.5)  # ahead: 10 - 4.5
+    assert box_gaps(ego0, agents, np.zeros((3, 1), bool))[0, 0] == np.inf  # nothing valid
+    assert box_gaps(ego0, np.zeros((0, 1, 4, 2)), np.zeros((0, 1), bool)).shape == (1, 1)
+    inside = box_corners(1.0, 0.5, 0.3, 4.5, 2.0)[None, None]
+    assert box_gaps(ego0, inside, np.ones((1, 1), bool))[0, 0] < 0  # interpenetrating: minus the depth

@@ -3,6 +3,7 @@ waypoint's integer part would have cost on a fixture road."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from magnified.config import Config, RewardConfig
 from magnified.inputs.codec import align_tokens, decode_plan, encode_plan
@@ -79,6 +80,21 @@ def test_alternatives_price_moving_a_waypoint_into_a_car_or_off_the_road():
     assert delta(3, 0, 21.0) == 0.0  # along the lane
     none = alternatives(scene, plan, Reward(RewardConfig(scale=0.0)), TABLE, 4.0)
     assert len(none.positions) == len(alts.positions) and not none.reward_deltas.any()
+
+
+def test_near_miss_terms_price_alternatives_that_stay_on_the_road():
+    # the road edge at y = -1.85 and a 2 m wide ego: a box centred at y has 0.85 + y m of clearance to it
+    scene = straight_road_scene().in_ego_frame()
+    plan = text_plan(np.column_stack([5.0 * np.arange(1, 9), np.full(8, 0.25)]))
+    reward = Reward(RewardConfig(near_edge=0.5, near_m=1.0))
+    alts = alternatives(scene, plan, reward, TABLE, 4.0)
+    where = integer_positions(plan.tokens, plan.alignment.waypoint_token, TABLE)
+    sel = alts.positions == where[2, 1]  # waypoint 2: the box heads along the road there
+    ids, values = TABLE.candidates(int(plan.tokens[where[2, 1]]), 0.25, 4.0)
+    by_value = dict(zip(np.round(values, 2).tolist(), (alts.reward_deltas[sel][alts.token_ids[sel] == t][0] for t in ids)))
+    assert by_value[-0.25] == pytest.approx(-0.5 * 0.4)  # 0.6 m from the edge, still on the road
+    assert by_value[-1.25] == pytest.approx(-0.5 - 0.5 * 1.0)  # over it: off-road (w_o = 0.5) and a full near miss
+    assert by_value[1.25] == 0.0  # farther from the edge than the margin, as the plan is
 
 
 def test_no_alternatives_without_a_radius():

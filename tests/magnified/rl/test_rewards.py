@@ -4,9 +4,11 @@ import pytest
 
 from magnified.config import RewardConfig
 from magnified.metrics.planning import score_plans
-from magnified.rl.rewards import (TERMS, Reward, RewardError, WaypointCosts, per_waypoint, register_term, token_rewards,
+from magnified.rl.rewards import (TERMS, Reward, RewardError, WaypointCosts, nearness, per_waypoint, register_term,
+                               token_rewards,
                                waypoint_costs)
-from tests.fixtures import constant_velocity_plan, lead_braking_scene, logged_plan, scene_offroad_at, scene_with_overlap_at
+from tests.fixtures import (AgentSpec, constant_velocity_plan, lead_braking_scene, logged_plan, scene_offroad_at,
+                            scene_with_overlap_at, straight_road_scene)
 
 
 def _costs(overlap, offroad, valid=None, **kw):
@@ -150,3 +152,27 @@ def test_a_negative_reward_scale_is_an_error():
 
     with pytest.raises(ConfigError, match="reward.scale"):
         RewardConfig(scale=-1.0)
+
+
+def test_nearness_is_one_at_contact_and_zero_from_the_margin():
+    np.testing.assert_allclose(nearness(np.array([-0.3, 0.0, 0.25, 1.0, 3.0, np.inf, np.nan]), 1.0),
+                               [1.0, 1.0, 0.75, 0.0, 0.0, 0.0, 0.0])
+
+
+def test_near_miss_terms_from_a_scored_plan():
+    # lane 0 at y = 0, its edge at y = -1.85; a car parked in lane 1 (y = 3.7) at x = 20; the ego 2 m wide
+    scene = straight_road_scene(agents=(AgentSpec(x=20.0, y=3.7, length=4.5, width=2.0),)).in_ego_frame()
+    plan = np.column_stack([np.linspace(0.5, 40.0, 80), np.full(80, -0.5)])  # (T, 2) 0.35 m inside the edge
+    plan[:5, 1] = np.linspace(-0.1, -0.5, 5)  # (the first waypoint's steps turn across from y = 0)
+    costs = score_plans(scene, plan[None])
+    wc = waypoint_costs(costs, 0, 5)
+    np.testing.assert_allclose(wc.edge_clearance[1:], 0.35, atol=1e-9)
+    assert wc.edge_clearance[0] < 0.35
+    beside = np.abs(np.linspace(0.5, 40.0, 80)[4::5] - 20.0) < 4.0  # waypoints level with the parked car
+    assert np.allclose(wc.agent_clearance[beside], 3.7 + 0.5 - 2.0) and (wc.agent_clearance >= 2.2 - 1e-6).all()
+    terms = Reward(RewardConfig(near_edge=0.2, near_agent=0.1, near_m=3.0)).waypoint_rewards(wc)
+    np.testing.assert_allclose(terms.terms["near_edge"][1:], -0.2 * (1 - 0.35 / 3.0), rtol=1e-6)
+    np.testing.assert_allclose(terms.terms["near_agent"][beside], -0.1 * (1 - 2.2 / 3.0), rtol=1e-6)
+    assert (terms.terms["near_agent"][beside] < 0).all()
+    with pytest.raises(RewardError, match="edge_clearance"):
+        Reward(RewardConfig(near_edge=1.0)).waypoint_rewards(_costs([0], [0]))
