@@ -186,3 +186,14 @@ def test_the_progress_term_pays_each_segment_the_route_it_drove(planner, branchi
         assert r.reward_terms["executed"] == pytest.approx(1.0, rel=1e-3)
         later = 7 - r.replan_index
         assert r.reward_terms["return_to_go"] == pytest.approx(sum(0.5 ** j for j in range(1, later + 1)), rel=1e-3)
+
+
+def test_the_near_edge_term_prices_each_executed_segments_clearance(planner):
+    cfg = dataclasses.replace(planner.cfg, reward=dataclasses.replace(planner.cfg.reward, near_edge=0.2, near_m=1.0))
+    scene = straight_road_scene(yaw=0.3, origin=(-4.0, 2.0))
+    rollouts = collect(ModelPlanner(planner.policy, planner.tokenizer, cfg), Reward(cfg.reward), [scene], cfg,
+                       run="r", actor_id="a0", policy_version=0, seed=1)
+    for r in rollouts:  # lane 0's centre, a 2 m wide ego: 0.85 m from the edge, 0.15 of a near miss per waypoint
+        assert not r.offroad.any()
+        assert r.reward_terms["near_edge"] == pytest.approx(-0.2 * 0.15 * 2, rel=1e-3)
+        assert r.reward_terms["executed"] == pytest.approx(-0.2 * 0.15 * 2, rel=1e-3)
