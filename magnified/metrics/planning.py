@@ -237,7 +237,8 @@ def score_plans_against(ego_xy: np.ndarray, ego_heading: np.ndarray, ego_size: t
     gaps = box_gaps(corners, agent_corners, agent_valid)  # (K, T)
     return PlanCosts(overlap=np.where(valid, counts, 0).astype(np.int32), offroad=(outside > OFFROAD_EPS_M) & valid,
                      valid=valid, offroad_valid=off_ok & valid, heading=np.asarray(ego_heading, np.float64),
-                     edge_clearance=np.where(off_ok & valid, -outside, np.inf), agent_clearance=np.where(valid, gaps, np.inf))
+                     edge_clearance=np.where(off_ok & valid, -outside, np.inf),
+                     agent_clearance=np.where(valid, gaps, np.inf))
 
 
 def scene_agents(scene: Scene, num_steps: int) -> tuple[np.ndarray, np.ndarray]:

@@ -5,7 +5,8 @@ import shapely
 
 from magnified.metrics import edges, geometry
 from magnified.metrics.edges import EdgeIndex, signed_distance_to_edges
-from magnified.metrics.geometry import (box_corners, box_frames, box_gaps, boxes_overlap, frame_rows, frames_overlap, overlapping_pairs, plan_headings)
+from magnified.metrics.geometry import (box_corners, box_frames, box_gaps, boxes_overlap, frame_rows, frames_overlap,
+                                        overlapping_pairs, plan_headings)
 from tests.fixtures import convex_polygon, ring_segments
 
 

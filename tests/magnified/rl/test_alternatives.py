@@ -91,7 +91,8 @@ def test_near_miss_terms_price_alternatives_that_stay_on_the_road():
     where = integer_positions(plan.tokens, plan.alignment.waypoint_token, TABLE)
     sel = alts.positions == where[2, 1]  # waypoint 2: the box heads along the road there
     ids, values = TABLE.candidates(int(plan.tokens[where[2, 1]]), 0.25, 4.0)
-    by_value = dict(zip(np.round(values, 2).tolist(), (alts.reward_deltas[sel][alts.token_ids[sel] == t][0] for t in ids)))
+    deltas = [alts.reward_deltas[sel][alts.token_ids[sel] == t][0] for t in ids]
+    by_value = dict(zip(np.round(values, 2).tolist(), deltas))
     assert by_value[-0.25] == pytest.approx(-0.5 * 0.4)  # 0.6 m from the edge, still on the road
     assert by_value[-1.25] == pytest.approx(-0.5 - 0.5 * 1.0)  # over it: off-road (w_o = 0.5) and a full near miss
     assert by_value[1.25] == 0.0  # farther from the edge than the margin, as the plan is
