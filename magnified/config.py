@@ -128,6 +128,11 @@ class RewardConfig(Section):
     near_agent: float = _f(0.0, "weight of the near-miss cost to other agents' boxes, as near_edge (off by default)",
                            ge=0)
     near_m: float = _f(1.0, "the near-miss margin [m]: a clearance under it costs, linearly up to 1 at contact", gt=0)
+    imitation: float = _f(0.0, "weight of the imitation cost: each waypoint's distance from the logged ego position at "
+                               "its step, over imitation_m, clipped to 1 (off by default)", ge=0)
+    imitation_m: float = _f(10.0, "the distance [m] from the log at which a waypoint's imitation cost reaches 1", gt=0)
+    safety: float = _f(1.0, "multiplies the overlap and off-road weights; 0 leaves only the optional terms (the "
+                            "control for them)", ge=0)
     scale: float = _f(1.0, "multiplies every reward and penalty; 0 is the no-reward control (the same update, no "
                            "signal)", ge=0)
     shuffle: bool = _f(False, "the shuffled-reward control: the learner permutes each batch's per-plan token rewards "

@@ -12,7 +12,7 @@ from magnified.config import Config, load_config
 from magnified.inputs.raster import render as render_raster
 from magnified.metrics.planning import road_edge_index, score_plans_against
 from magnified.policy.base import PlanResult
-from magnified.rl.rewards import Reward, WaypointCosts, waypoint_costs
+from magnified.rl.rewards import Reward, WaypointCosts, plan_log_error, waypoint_costs
 from magnified.types.route import sample_route
 from magnified.types.scene import Scene
 from sim import simulator
@@ -140,10 +140,15 @@ class LogReplayEnv(gym.Env):
                                     road_edge_index(st.log.roadgraph))  # (1, n)
         pose = before.ego_pose()  # x, y, heading, speed before the segment
         route = st.log.route
+        steps = st.start + len(ego_xy) - n + 1 + np.arange(n)  # the segment's steps in the log
+        inside = steps < st.log.num_steps
+        at = np.minimum(steps, st.log.num_steps - 1)
+        log_error = plan_log_error(ego_xy[-n:], st.log.sdc_xy[at], inside & st.log.tracks.valid[sdc, at])
         wc = waypoint_costs(costs, 0, 1, plan_10hz=ego_xy[-n:], dt=st.dt,
                             route_xy=None if route is None else route.xy,
                             route_valid=None if route is None else route.valid,
-                            initial_speed=float(pose[3]), initial_heading=float(pose[2]), origin_xy=pose[:2])
+                            initial_speed=float(pose[3]), initial_heading=float(pose[2]), origin_xy=pose[:2],
+                            log_error_10hz=log_error)
         self._last_costs = wc
         return wc
 

@@ -20,11 +20,11 @@ import numpy as np
 
 from magnified.config import Config, ConfigError
 from magnified.io.rollout import RolloutData
-from magnified.metrics.planning import PlanCosts
+from magnified.metrics.planning import PlanCosts, logged_future
 from magnified.policy.base import PlanResult
 from magnified.policy.planner import ModelPlanner
 from magnified.rl.alternatives import executed_alternatives, integer_tokens
-from magnified.rl.rewards import PATH_TERMS, Reward, WaypointCosts, waypoint_costs
+from magnified.rl.rewards import PATH_TERMS, Reward, WaypointCosts, plan_log_error, waypoint_costs
 from magnified.rl.scoring import ScoredPlan, collect_rollouts, steps_per_waypoint, to_rollout
 from magnified.types.route import with_route
 from magnified.types.scene import Route, Scene
@@ -52,29 +52,35 @@ def segment_costs(costs: PlanCosts, start: int, num_waypoints: int, s: int) -> P
 @dataclass(frozen=True)
 class Drive:
     """What one drive executed, world frame: path (H + 1, 2) [m] the ego's positions at steps 0..H (step 0: the
-    start), costs (1, H) at steps 1..H against the other agents as simulated, and the route its progress term is
-    measured along (one with under two valid points gives no progress)."""
+    start), costs (1, H) at steps 1..H against the other agents as simulated, the route its progress term is
+    measured along (one with under two valid points gives no progress), and log_error (H,) [m], the path's distance
+    from the logged ego at steps 1..H (NaN where there is no log), which the imitation term prices."""
 
     path: np.ndarray
     costs: PlanCosts
     route: Route
     dt: float
+    log_error: np.ndarray
 
     @classmethod
-    def of(cls, world: World, i: int, start: Scene, dt: float) -> Drive:
-        """Drive i of `world`, whose observation at step 0 was `start`."""
+    def of(cls, world: World, i: int, start: Scene, dt: float, log: Scene | None = None) -> Drive:
+        """Drive i of `world`, whose observation at step 0 was `start`; `log` (default `start`) holds the logged
+        ego future the path is measured against."""
         ego_xy, costs = world.executed(i)
+        log_error = plan_log_error(ego_xy, *logged_future(start if log is None else log, len(ego_xy)))
         return cls(np.concatenate([start.sdc_xy[start.current_time_index][None], ego_xy]), costs,
-                   with_route(start).route, dt)
+                   with_route(start).route, dt, log_error)
 
     def waypoint_costs(self, start: int, num_waypoints: int, s: int, reward: Reward) -> WaypointCosts:
         """The costs of `num_waypoints` waypoints of `s` steps from step `start`; the path's terms (route progress,
         jerk, infeasibility) only when `reward` uses them."""
         seg = segment_costs(self.costs, start, num_waypoints, s)
+        err = self.log_error[start:start + num_waypoints * s]
         if not reward.uses(*PATH_TERMS):
-            return waypoint_costs(seg, 0, s)
+            return waypoint_costs(seg, 0, s, log_error_10hz=err)
         return waypoint_costs(seg, 0, s, plan_10hz=self.path[start + 1:start + 1 + num_waypoints * s], dt=self.dt,
-                              route_xy=self.route.xy, route_valid=self.route.valid, origin_xy=self.path[start])
+                              route_xy=self.route.xy, route_valid=self.route.valid, origin_xy=self.path[start],
+                              log_error_10hz=err)
 
 
 def segment_reward(drive: Drive, start: int, executed: int, reward: Reward, s: int) -> float:
@@ -162,13 +168,14 @@ def drive_and_score(world: World, planner, reward: Reward, settings: EvalSetting
                     batch_index: int) -> list[RolloutData]:
     """Run the re-plan loop on `world` (drive i = sample i % S of scene i // S) and make every plan a rollout."""
     seen: list[tuple[int, list[Scene], list[PlanResult]]] = []
+    logs = world.observe(True, 0)  # the logged ego futures, before the drives move
     replan_loop(world, sampling_planner(planner), settings, Timing(), seed * 1_000_003 + batch_index,
                 on_plan=lambda step, obs, results: seen.append((step, obs, results)))
     h, s, out = settings.horizon_steps, steps_per_waypoint(cfg), []
     spans = [(step, min(settings.replan_every, h - step)) for step, _, _ in seen]
     table = integer_tokens(planner.tokenizer) if cfg.rl.counterfactual > 0 else None
     for i in range(len(seen[0][1]) if seen else 0):
-        drive = Drive.of(world, i, seen[0][1][i], 1.0 / settings.sim_hz)
+        drive = Drive.of(world, i, seen[0][1][i], 1.0 / settings.sim_hz, log=logs[i])
         boxes = None if table is None else world.agent_boxes(i)
         scored = [score_segment(results[i], drive, step, n, reward, cfg) for (_, _, results), (step, n)
                   in zip(seen, spans)]

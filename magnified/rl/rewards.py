@@ -28,6 +28,8 @@ class WaypointCosts:
     infeasible  (N,) bool, any kinematically infeasible step in the window, or None
     edge_clearance, agent_clearance (N,) float [m], the least clearance to a road edge / another agent's box over
                 the window (PlanCosts; negative: off-road / overlapping, +inf: nothing to clear), or None
+    log_error   (N,) float [m], the waypoint's distance from the logged ego position at its step (NaN where the log
+                is invalid), or None
     """
 
     overlap: np.ndarray
@@ -38,6 +40,7 @@ class WaypointCosts:
     infeasible: np.ndarray | None = None
     edge_clearance: np.ndarray | None = None
     agent_clearance: np.ndarray | None = None
+    log_error: np.ndarray | None = None
 
     @property
     def num_waypoints(self) -> int:
@@ -84,14 +87,16 @@ register_term("progress", lambda c, cfg: -_need(c, "progress"))  # progress is a
 register_term("infeasibility", lambda c, cfg: _need(c, "infeasible"))
 register_term("near_edge", lambda c, cfg: nearness(_need(c, "edge_clearance"), cfg.near_m))
 register_term("near_agent", lambda c, cfg: nearness(_need(c, "agent_clearance"), cfg.near_m))
+register_term("imitation", lambda c, cfg: np.clip(np.nan_to_num(_need(c, "log_error") / cfg.imitation_m, nan=0.0),
+                                                  0.0, 1.0))
 PATH_TERMS = ("comfort", "progress", "infeasibility")  # the terms that need the plan's 10 Hz path
 
 
 def default_weights(cfg: RewardConfig) -> dict[str, float]:
-    """Term weights from the config: r_t = -(1-w_o) c_t - w_o I_t, plus the optional terms."""
-    return {"overlap": 1.0 - cfg.w_o, "offroad": cfg.w_o, "comfort": cfg.comfort,
+    """Term weights from the config: r_t = -safety ((1-w_o) c_t + w_o I_t), plus the optional terms."""
+    return {"overlap": cfg.safety * (1.0 - cfg.w_o), "offroad": cfg.safety * cfg.w_o, "comfort": cfg.comfort,
             "progress": cfg.progress, "infeasibility": cfg.infeasibility, "near_edge": cfg.near_edge,
-            "near_agent": cfg.near_agent}
+            "near_agent": cfg.near_agent, "imitation": cfg.imitation}
 
 
 class Reward:
@@ -154,9 +159,10 @@ def per_waypoint(c_10hz: np.ndarray, steps_per_waypoint: int) -> np.ndarray:
 def waypoint_costs(costs: PlanCosts, row: int, steps_per_waypoint: int, plan_10hz: np.ndarray | None = None,
                    dt: float = 0.1, route_xy: np.ndarray | None = None, route_valid: np.ndarray | None = None,
                    initial_speed: float | None = None, initial_heading: float = 0.0,
-                   origin_xy=(0.0, 0.0)) -> WaypointCosts:
+                   origin_xy=(0.0, 0.0), log_error_10hz: np.ndarray | None = None) -> WaypointCosts:
     """WaypointCosts of plan `row` of `costs` (10 Hz); jerk, infeasibility and (with a route)
-    progress are filled in when its 10 Hz plan (T, 2) [m] is given. Jerk and infeasibility are
+    progress are filled in when its 10 Hz plan (T, 2) [m] is given, the imitation distance when its distance from the
+    log at each step (T,) [m] is (log_error, plan_log_error). Jerk and infeasibility are
     judged at the waypoints' own rate (every `steps_per_waypoint` steps), so the kinks of a
     linearly upsampled plan do not count as spikes."""
     s = steps_per_waypoint
@@ -183,7 +189,17 @@ def waypoint_costs(costs: PlanCosts, row: int, steps_per_waypoint: int, plan_10h
                          offroad=per_waypoint(costs.offroad[row] & costs.offroad_valid[row], s), valid=valid,
                          jerk=jerk, progress=progress, infeasible=infeasible,
                          edge_clearance=-per_waypoint(-costs.edge_clearance[row], s),
-                         agent_clearance=-per_waypoint(-costs.agent_clearance[row], s))
+                         agent_clearance=-per_waypoint(-costs.agent_clearance[row], s),
+                         log_error=None if log_error_10hz is None else np.asarray(log_error_10hz, np.float64)[s - 1::s])
+
+
+def plan_log_error(plan_10hz: np.ndarray, log_xy: np.ndarray, log_valid: np.ndarray,
+                   plan_valid: np.ndarray | None = None) -> np.ndarray:
+    """Distance [m] (T,) of a 10 Hz path (T, 2) from the logged ego positions (T, 2) at the same steps; NaN where the
+    log (or the path, given plan_valid) is invalid."""
+    ok = np.asarray(log_valid, bool) & (True if plan_valid is None else np.asarray(plan_valid, bool))
+    d = np.linalg.norm(np.asarray(plan_10hz, np.float64) - np.asarray(log_xy, np.float64), axis=-1)
+    return np.where(ok, d, np.nan)
 
 
 # ----------------------------------------------------------------------------- tokens

@@ -6,10 +6,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from magnified.config import Config
-from magnified.metrics.planning import PlanCosts, score_plans
+from magnified.metrics.planning import PlanCosts, logged_future, score_plans
 from magnified.policy.base import PlanResult
 from magnified.rl.alternatives import Alternatives, alternatives, integer_tokens
-from magnified.rl.rewards import PATH_TERMS, Reward, waypoint_costs
+from magnified.rl.rewards import PATH_TERMS, Reward, plan_log_error, waypoint_costs
 from magnified.io.rollout import RolloutData
 from magnified.types.scene import Scene
 from magnified.inputs.codec import upsample
@@ -46,8 +46,10 @@ def score_plan(scene: Scene, plan: PlanResult, cfg: Config, reward: Reward) -> S
     valid10 = np.arange(len(xy10)) < plan.num_parsed * s  # (T,) only parsed waypoints are scored
     costs = score_plans(scene, xy10[None], plan_valid=valid10[None])
     route = scene.route if reward.uses("progress") else None  # in the scene's (ego) frame
+    log_error = plan_log_error(xy10, *logged_future(scene, len(xy10)), valid10) if reward.uses("imitation") else None
     wc = waypoint_costs(costs, 0, s, plan_10hz=xy10 if reward.uses(*PATH_TERMS) else None,
-                        route_xy=None if route is None else route.xy, route_valid=None if route is None else route.valid)
+                        route_xy=None if route is None else route.xy, route_valid=None if route is None else route.valid,
+                        log_error_10hz=log_error)
     terms = reward.waypoint_rewards(wc)
     k = plan.num_parsed
     missing = cfg.trajectory.num_waypoints - k

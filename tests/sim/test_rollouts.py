@@ -197,3 +197,20 @@ def test_the_near_edge_term_prices_each_executed_segments_clearance(planner):
         assert not r.offroad.any()
         assert r.reward_terms["near_edge"] == pytest.approx(-0.2 * 0.15 * 2, rel=1e-3)
         assert r.reward_terms["executed"] == pytest.approx(-0.2 * 0.15 * 2, rel=1e-3)
+
+
+def test_the_imitation_term_prices_the_executed_paths_distance_from_the_log(planner):
+    cfg = dataclasses.replace(planner.cfg, reward=dataclasses.replace(planner.cfg.reward, imitation=0.1,
+                                                                      imitation_m=10.0))
+    slow = np.stack([np.arange(1, 17) * 3.0, np.zeros(16)], axis=1)  # 6 m/s; the log drives on at 10 m/s
+    slow_planner = ModelPlanner(ScriptedPolicy(planner.tokenizer, encode_plan(slow)), planner.tokenizer, cfg)
+    fast = collect(ModelPlanner(planner.policy, planner.tokenizer, cfg), Reward(cfg.reward),
+                   [straight_road_scene(yaw=0.3, origin=(-4.0, 2.0))], cfg, run="r", actor_id="a0", policy_version=0,
+                   seed=1)
+    lagging = collect(slow_planner, Reward(cfg.reward), [straight_road_scene(yaw=0.3, origin=(-4.0, 2.0))], cfg,
+                      run="r", actor_id="a0", policy_version=0, seed=1)
+    assert all(r.reward_terms["imitation"] == pytest.approx(0.0, abs=1e-3) for r in fast)  # on the log's path
+    # re-plan r starts 4 m * r behind the log and falls 0.4 m further behind each step: waypoints at 2 and 4 m more
+    for r in lagging:
+        gap = 4.0 * r.replan_index + np.array([2.0, 4.0])
+        assert r.reward_terms["imitation"] == pytest.approx(-0.1 * np.minimum(gap / 10.0, 1.0).sum(), abs=2e-3)

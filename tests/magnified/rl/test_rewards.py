@@ -4,7 +4,8 @@ import pytest
 
 from magnified.config import RewardConfig
 from magnified.metrics.planning import score_plans
-from magnified.rl.rewards import (TERMS, Reward, RewardError, WaypointCosts, nearness, per_waypoint, register_term,
+from magnified.rl.rewards import (TERMS, Reward, RewardError, WaypointCosts, nearness, per_waypoint, plan_log_error,
+                               register_term,
                                token_rewards,
                                waypoint_costs)
 from tests.fixtures import (AgentSpec, constant_velocity_plan, lead_braking_scene, logged_plan, scene_offroad_at,
@@ -176,3 +177,27 @@ def test_near_miss_terms_from_a_scored_plan():
     assert (terms.terms["near_agent"][beside] < 0).all()
     with pytest.raises(RewardError, match="edge_clearance"):
         Reward(RewardConfig(near_edge=1.0)).waypoint_rewards(_costs([0], [0]))
+
+
+def test_the_imitation_term_prices_each_waypoints_distance_from_the_log():
+    scene = straight_road_scene(ego_speed=10.0).in_ego_frame()  # the log: 10 m/s along y = 0
+    log, ok = logged_plan(scene), np.ones(80, bool)
+    wc = waypoint_costs(score_plans(scene, log[None]), 0, 5, log_error_10hz=plan_log_error(log, log, ok))
+    np.testing.assert_allclose(wc.log_error, 0.0, atol=1e-9)
+    # 1 m to the side for the first 40 steps (8 waypoints), then 6 m: 1/4 of the cost, then (clipped) all of it
+    plan = log + np.where(np.arange(80)[:, None] < 40, [0.0, 1.0], [0.0, 6.0])
+    wc = waypoint_costs(score_plans(scene, plan[None]), 0, 5, log_error_10hz=plan_log_error(plan, log, ok))
+    np.testing.assert_allclose(wc.log_error, np.where(np.arange(16) < 8, 1.0, 6.0), atol=1e-9)
+    terms = Reward(RewardConfig(imitation=0.2, imitation_m=4.0)).waypoint_rewards(wc)
+    np.testing.assert_allclose(terms.terms["imitation"], np.where(np.arange(16) < 8, -0.05, -0.2), rtol=1e-6)
+    assert np.isnan(plan_log_error(log[:3], log[:3], np.array([True, False, True]))[1])  # no log: no cost
+    with pytest.raises(RewardError, match="log_error"):
+        Reward(RewardConfig(imitation=0.2)).waypoint_rewards(_costs([0], [0]))
+
+
+def test_safety_zero_leaves_only_the_optional_terms():
+    r = Reward(RewardConfig(safety=0.0, imitation=0.1))
+    assert set(r.weights) == {"imitation"}
+    terms = r.waypoint_rewards(_costs([2, 0], [1, 1], log_error=np.array([5.0, np.nan])))
+    np.testing.assert_allclose(terms.total, [-0.05, 0.0])
+    assert Reward(RewardConfig(safety=2.0)).weights == {"overlap": 1.0, "offroad": 1.0}
