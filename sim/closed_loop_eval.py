@@ -201,6 +201,12 @@ def main(argv: list[str] | None = None) -> int:
     metrics = write_outputs(out, results, timing, cfg, policy, scenes, max(args.video, 0))
 
     print(table(Summary(metrics["open_loop"], metrics["closed_loop"], metrics["compounding"])))
+    m = metrics.get("samples") or {}
+    if all(m.get(key) is not None for key in ("overlap_rate", "offroad_rate", "best_of_k_overlap_rate",
+                                               "best_of_k_offroad_rate")):
+        print(f"{m['k']} sampled plans a scene: overlap rate {m['overlap_rate']:.4f}, off-road rate "
+              f"{m['offroad_rate']:.4f}; every sample fails in {m['best_of_k_overlap_rate']:.4f} / "
+              f"{m['best_of_k_offroad_rate']:.4f} of scenes (the best of the {m['k']}, an oracle bound)")
     total = time.perf_counter() - t0
     print(f"{len(results)} scenes in {total:.1f} s (policy {timing.policy_s:.2f} s, simulation {timing.sim_s:.2f} s); "
           f"wrote {out}/metrics.json")

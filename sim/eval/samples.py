@@ -55,8 +55,15 @@ def with_samples(results: list[SceneResult], scenes: list[Scene], sampler: Plann
     return [dataclasses.replace(r, samples=m) for r, m in zip(results, means)]
 
 
+BEST_OF_K_KEYS = ("overlap_rate", "offroad_rate")
+
+
 def aggregate_samples(results: list[SceneResult]) -> dict | None:
-    """metrics.json's "samples": the mean over scenes of each per-scene mean, and K; None without samples."""
+    """metrics.json's "samples": the mean over scenes of each per-scene mean, and K; None without samples.
+
+    best_of_k_<rate>: the share of scenes where every sampled plan fails that rate, i.e. the rate a pick of the
+    best of the K samples (for that rate alone, knowing the log's future) would leave: how far the policy's own
+    samples reach, an oracle bound and not a result."""
     rows = [r.samples for r in results if r.samples is not None]
     if not rows:
         return None
@@ -64,4 +71,7 @@ def aggregate_samples(results: list[SceneResult]) -> dict | None:
     for key in SAMPLE_KEYS:
         vals = [row[key] for row in rows if row.get(key) is not None]
         out[key] = float(np.mean(vals)) if vals else None
+    for key in BEST_OF_K_KEYS:
+        vals = [row[key] for row in rows if row.get(key) is not None]
+        out[f"best_of_k_{key}"] = float(np.mean(np.asarray(vals) >= 1.0 - 1e-9)) if vals else None
     return out
