@@ -53,29 +53,31 @@ def segment_costs(costs: PlanCosts, start: int, num_waypoints: int, s: int) -> P
 class Drive:
     """What one drive executed, world frame: path (H + 1, 2) [m] the ego's positions at steps 0..H (step 0: the
     start), costs (1, H) at steps 1..H against the other agents as simulated, the route its progress term is
-    measured along (one with under two valid points gives no progress), and log_error (H,) [m], the path's distance
-    from the logged ego at steps 1..H (NaN where there is no log), which the imitation term prices."""
+    measured along (one with under two valid points gives no progress), and the logged ego at steps 1..H, log_xy
+    (H, 2) and log_valid (H,), which the imitation term measures the path against."""
 
     path: np.ndarray
     costs: PlanCosts
     route: Route
     dt: float
-    log_error: np.ndarray
+    log_xy: np.ndarray
+    log_valid: np.ndarray
 
     @classmethod
     def of(cls, world: World, i: int, start: Scene, dt: float, log: Scene | None = None) -> Drive:
         """Drive i of `world`, whose observation at step 0 was `start`; `log` (default `start`) holds the logged
         ego future the path is measured against."""
         ego_xy, costs = world.executed(i)
-        log_error = plan_log_error(ego_xy, *logged_future(start if log is None else log, len(ego_xy)))
+        log_xy, log_valid = logged_future(start if log is None else log, len(ego_xy))
         return cls(np.concatenate([start.sdc_xy[start.current_time_index][None], ego_xy]), costs,
-                   with_route(start).route, dt, log_error)
+                   with_route(start).route, dt, log_xy, log_valid)
 
     def waypoint_costs(self, start: int, num_waypoints: int, s: int, reward: Reward) -> WaypointCosts:
         """The costs of `num_waypoints` waypoints of `s` steps from step `start`; the path's terms (route progress,
         jerk, infeasibility) only when `reward` uses them."""
         seg = segment_costs(self.costs, start, num_waypoints, s)
-        err = self.log_error[start:start + num_waypoints * s]
+        sl = slice(start, start + num_waypoints * s)
+        err = plan_log_error(self.path[1:][sl], self.log_xy[sl], self.log_valid[sl])
         if not reward.uses(*PATH_TERMS):
             return waypoint_costs(seg, 0, s, log_error_10hz=err)
         return waypoint_costs(seg, 0, s, plan_10hz=self.path[start + 1:start + 1 + num_waypoints * s], dt=self.dt,
@@ -184,8 +186,9 @@ def drive_and_score(world: World, planner, reward: Reward, settings: EvalSetting
         for r, ((step, obs, results), (_, n)) in enumerate(zip(seen, spans)):
             scene, plan = obs[i], results[i]
             with_g = with_return_to_go(scored[r], plan, togo[r], n // s, reward.cfg.level)
-            alts = None if boxes is None else executed_alternatives(scene, plan, *boxes, step, n // s, reward, table,
-                                                                    cfg.rl.counterfactual_radius, cfg.trajectory.sim_hz)
+            alts = None if boxes is None else executed_alternatives(
+                scene, plan, *boxes, step, n // s, reward, table, cfg.rl.counterfactual_radius, cfg.trajectory.sim_hz,
+                log_xy=drive.log_xy, log_valid=drive.log_valid)
             rollout = to_rollout(scene.in_ego_frame(), plan, with_g, run=run, actor_id=actor_id,
                                  policy_version=policy_version, seed=seed,
                                  group_id=(f"{actor_id}:{batch_index}:{i // samples_per_scene}" if r == 0

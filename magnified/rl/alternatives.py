@@ -4,7 +4,7 @@ A waypoint "12.34, -3.21" is written as the tokens 12 .34 , -3 .21; the integer 
 the waypoint to the metre. For each of them the actor scores every other integer token whose value lies
 within `radius` metres of the sampled one, keeping the fraction and the rest of the plan: the ego box is
 put there at the waypoint's own time step, with the sampled plan's heading, against the logged agents and
-the road edges. The reward change of each alternative lets the learner take the expected gradient over that
+the road edges (and, with reward.imitation, against the logged ego at that step). The reward change of each alternative lets the learner take the expected gradient over that
 token's values in closed form (rl.counterfactual) instead of one sampled action's.
 """
 from __future__ import annotations
@@ -16,7 +16,7 @@ import numpy as np
 
 from magnified.inputs.codec import upsample
 from magnified.metrics.geometry import plan_headings
-from magnified.metrics.planning import road_edge_index, scene_agents, score_plans_against
+from magnified.metrics.planning import logged_future, road_edge_index, scene_agents, score_plans_against
 from magnified.policy.base import PlanResult
 from magnified.rl.rewards import Reward
 from magnified.types.frame import Frame
@@ -91,11 +91,14 @@ def integer_positions(tokens: np.ndarray, ends: np.ndarray, table: IntegerTokens
 
 def alternatives_against(plan: PlanResult, num_waypoints: int, ego_size: tuple[float, float], agent_corners: np.ndarray,
                          agent_valid: np.ndarray, edges, reward: Reward, table: IntegerTokens, radius: float,
-                         hz: float = 10.0, frame: Frame = Frame()) -> Alternatives:
+                         hz: float = 10.0, frame: Frame = Frame(), log_xy: np.ndarray | None = None,
+                         log_valid: np.ndarray | None = None) -> Alternatives:
     """The counterfactual integer tokens of the plan's first `num_waypoints` waypoints, each alternative placed at
     its waypoint's own step against the other agents' boxes there: agent_corners (A, N, 4, 2) and agent_valid
     (A, N), N = num_waypoints, and the road edges (EdgeIndex or None), all in the coordinates where the plan's
-    frame (its ego at t0, heading +x) is `frame`. The ego box takes the sampled plan's tangent heading."""
+    frame (its ego at t0, heading +x) is `frame`. The ego box takes the sampled plan's tangent heading. With the
+    logged ego at those steps, log_xy (N, 2) and log_valid (N,) in the same coordinates, the imitation term is
+    priced too."""
     k = min(num_waypoints, plan.num_parsed)
     if k <= 0 or plan.tokens is None or plan.alignment is None or radius <= 0:
         return Alternatives.empty()
@@ -118,9 +121,12 @@ def alternatives_against(plan: PlanResult, num_waypoints: int, ego_size: tuple[f
     s = int(round(hz / plan.hz))
     steps = (np.arange(k) + 1) * s - 1  # each waypoint's own step
     heading = plan_headings(upsample(np.asarray(plan.xy, np.float64), plan.hz, hz)[None], 0.0)[0, steps]  # (K,)
-    scored = score_plans_against(frame.to_world(xy), np.repeat(heading[None] + frame.yaw, 2 * c + 1, 0), ego_size,
+    world = frame.to_world(xy)
+    scored = score_plans_against(world, np.repeat(heading[None] + frame.yaw, 2 * c + 1, 0), ego_size,
                                  agent_corners[:, :k], agent_valid[:, :k], edges, ok)
     r = reward.step_rewards(scored)  # (2C + 1, K)
+    if log_xy is not None and reward.uses("imitation"):
+        r = r + reward.imitation_rewards(world, log_xy[:k], log_valid[:k])
     delta = r - r[-1:]
     positions, token_ids, deltas = [], [], []
     for w, d, pos, ids, values in rows:
@@ -145,19 +151,25 @@ def alternatives(scene: Scene, plan: PlanResult, reward: Reward, table: IntegerT
     s = int(round(sim_hz / plan.hz))
     corners, valid = scene_agents(scene, max(k, 1) * s)
     steps = (np.arange(k) + 1) * s - 1
+    log_xy, log_valid = logged_future(scene, max(k, 1) * s)
     return alternatives_against(plan, k, sdc_size(scene), corners[:, steps], valid[:, steps],
-                                road_edge_index(scene.roadgraph), reward, table, radius, sim_hz)
+                                road_edge_index(scene.roadgraph), reward, table, radius, sim_hz,
+                                log_xy=log_xy[steps], log_valid=log_valid[steps])
 
 
 def executed_alternatives(scene: Scene, plan: PlanResult, agent_corners: np.ndarray, agent_valid: np.ndarray,
                           start: int, num_waypoints: int, reward: Reward, table: IntegerTokens, radius: float,
-                          sim_hz: float = 10.0) -> Alternatives:
+                          sim_hz: float = 10.0, log_xy: np.ndarray | None = None,
+                          log_valid: np.ndarray | None = None) -> Alternatives:
     """Closed loop: the counterfactual integer tokens of the `num_waypoints` waypoints a plan made at drive step
     `start` had executed, against the other agents as they were simulated: agent_corners (A, S, 4, 2) and
     agent_valid (A, S) at the drive's steps 1..S in the world frame of `scene`, the observation the plan was made
-    from (its SDC at the re-plan point is the plan's origin)."""
+    from (its SDC at the re-plan point is the plan's origin); log_xy (S, 2) and log_valid (S,), the logged ego at
+    the same steps, price the imitation term."""
     s = int(round(sim_hz / plan.hz))
     steps = start + (np.arange(num_waypoints) + 1) * s - 1
     inside = steps[steps < agent_corners.shape[1]]
+    log = {} if log_xy is None else dict(log_xy=np.asarray(log_xy)[inside], log_valid=np.asarray(log_valid)[inside])
     return alternatives_against(plan, len(inside), sdc_size(scene), agent_corners[:, inside], agent_valid[:, inside],
-                                road_edge_index(scene.roadgraph), reward, table, radius, sim_hz, scene.ego_frame())
+                                road_edge_index(scene.roadgraph), reward, table, radius, sim_hz, scene.ego_frame(),
+                                **log)

@@ -70,6 +70,12 @@ def nearness(clearance: np.ndarray, margin_m: float) -> np.ndarray:
     return np.clip(np.nan_to_num(x, nan=0.0), 0.0, 1.0)
 
 
+def imitation_cost(log_error: np.ndarray, scale_m: float) -> np.ndarray:
+    """The imitation cost of a distance from the log [m]: distance / scale, clipped to [0, 1]; 0 where there is no
+    log (NaN)."""
+    return np.clip(np.nan_to_num(np.asarray(log_error, np.float64) / scale_m, nan=0.0), 0.0, 1.0)
+
+
 # Each term maps costs (and the reward's config) to a per-waypoint COST (N,); the reward adds -weight * cost.
 TERMS: dict[str, Callable[[WaypointCosts, RewardConfig], np.ndarray]] = {}
 
@@ -87,8 +93,7 @@ register_term("progress", lambda c, cfg: -_need(c, "progress"))  # progress is a
 register_term("infeasibility", lambda c, cfg: _need(c, "infeasible"))
 register_term("near_edge", lambda c, cfg: nearness(_need(c, "edge_clearance"), cfg.near_m))
 register_term("near_agent", lambda c, cfg: nearness(_need(c, "agent_clearance"), cfg.near_m))
-register_term("imitation", lambda c, cfg: np.clip(np.nan_to_num(_need(c, "log_error") / cfg.imitation_m, nan=0.0),
-                                                  0.0, 1.0))
+register_term("imitation", lambda c, cfg: imitation_cost(_need(c, "log_error"), cfg.imitation_m))
 PATH_TERMS = ("comfort", "progress", "infeasibility")  # the terms that need the plan's 10 Hz path
 
 
@@ -123,6 +128,13 @@ class Reward:
         return -(w("overlap", 0.0) * costs.overlap + w("offroad", 0.0) * (costs.offroad & costs.offroad_valid)
                  + w("near_edge", 0.0) * nearness(costs.edge_clearance, self.cfg.near_m)
                  + w("near_agent", 0.0) * nearness(costs.agent_clearance, self.cfg.near_m))
+
+    def imitation_rewards(self, xy: np.ndarray, log_xy: np.ndarray, log_valid: np.ndarray) -> np.ndarray:
+        """The imitation term of positions xy (..., K, 2) against the log's (K, 2) at the same steps, valid (K,):
+        (..., K), 0 where the term is off or the log invalid (how the counterfactual alternatives price it)."""
+        w = self.weights.get("imitation", 0.0)
+        err = np.linalg.norm(np.asarray(xy, np.float64) - np.asarray(log_xy, np.float64), axis=-1)
+        return -w * imitation_cost(np.where(np.asarray(log_valid, bool), err, np.nan), self.cfg.imitation_m)
 
     def waypoint_rewards(self, costs: WaypointCosts) -> RewardTerms:
         """Reward per waypoint (N,), 0 at invalid waypoints, with each term's share for logging."""

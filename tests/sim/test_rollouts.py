@@ -70,14 +70,15 @@ def test_costs_land_on_the_executed_segment_and_come_back_as_return_to_go(planne
         assert np.count_nonzero(r.token_rewards) == 1
 
 
-def test_closed_loop_alternatives_price_the_executed_waypoints_against_the_simulated_agents():
+@pytest.mark.parametrize("imitation", [[], ["reward.imitation=0.5", "reward.imitation_m=4"]])
+def test_closed_loop_alternatives_price_the_executed_waypoints_against_the_simulated_agents(imitation):
     """Log agents and waypoint dynamics drive the log here, so each re-plan's alternatives must be the open-loop
-    ones on the log scene at that time, cut to the executed waypoints."""
+    ones on the log scene at that time, cut to the executed waypoints (the imitation term's too)."""
     from magnified.rl.alternatives import IntegerTokens, alternatives
     from magnified.types.route import with_route
     from tests.fixtures import AgentSpec
 
-    cfg = load_config(None, ["actor.mode=closed_loop", "actor.replan_every=10", "rl.counterfactual=1"])
+    cfg = load_config(None, ["actor.mode=closed_loop", "actor.replan_every=10", "rl.counterfactual=1", *imitation])
     tok = build_tokenizer(cfg.tokenizer)
     planner = ModelPlanner(ScriptedPolicy(tok, encode_plan(STRAIGHT)), tok, cfg)
     scene = straight_road_scene(agents=(AgentSpec(x=40.0, y=3.7, length=4.5, width=2.0),))  # parked, next lane
@@ -92,7 +93,7 @@ def test_closed_loop_alternatives_price_the_executed_waypoints_against_the_simul
         keep = want.positions <= r.waypoint_token_ends[1]
         np.testing.assert_array_equal(r.alt_positions, want.positions[keep])
         np.testing.assert_array_equal(r.alt_token_ids, want.token_ids[keep])
-        np.testing.assert_array_equal(r.alt_reward_deltas, want.reward_deltas[keep])
+        np.testing.assert_allclose(r.alt_reward_deltas, want.reward_deltas[keep], atol=1e-6)
         priced += int((r.alt_reward_deltas < 0).sum())
     assert priced > 0  # moving into the parked car or off the road costs something on some re-plan
 

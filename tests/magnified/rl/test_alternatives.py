@@ -109,3 +109,24 @@ def test_the_table_is_built_once_per_tokenizer():
 
     tok = BuiltinTokenizer()
     assert integer_tokens(tok) is integer_tokens(tok) and integer_tokens(tok).of_id == TABLE.of_id
+
+
+def test_the_imitation_term_prices_alternatives_against_the_logged_ego():
+    # the log drives along y = 0 at 10 m/s: waypoint w's logged position is (5 (w + 1), 0)
+    scene = straight_road_scene(ego_speed=10.0).in_ego_frame()
+    plan = text_plan(np.column_stack([5.0 * np.arange(1, 9), np.full(8, 0.25)]))
+    alts = alternatives(scene, plan, Reward(RewardConfig(safety=0.0, imitation=1.0, imitation_m=4.0)), TABLE, 4.0)
+    where = integer_positions(plan.tokens, plan.alignment.waypoint_token, TABLE)
+
+    def by_value(w, d):
+        sel = alts.positions == where[w, d]
+        ids, values = TABLE.candidates(int(plan.tokens[where[w, d]]), float(plan.xy[w, d]), 4.0)
+        return {round(v, 2): alts.reward_deltas[sel][alts.token_ids[sel] == t][0] for t, v in zip(ids, values)}
+
+    y, x = by_value(1, 1), by_value(3, 0)
+    assert y[-0.25] == pytest.approx(0.0, abs=1e-7)  # as far from the log as the plan, on the other side
+    assert y[-1.25] == pytest.approx(-(1.25 - 0.25) / 4.0) and y[2.25] == pytest.approx(-(2.25 - 0.25) / 4.0)
+    assert x[23.0] == pytest.approx(-(np.hypot(3.0, 0.25) - 0.25) / 4.0, rel=1e-5)
+    assert x[24.0] == pytest.approx(-(1.0 - 0.25 / 4.0), rel=1e-5)  # past imitation_m: the cost is clipped at 1
+    assert x[20.0] == 0.0 and not alternatives(scene, plan, Reward(RewardConfig(safety=0.0)), TABLE,
+                                               4.0).reward_deltas.any()
