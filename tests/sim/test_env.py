@@ -81,3 +81,16 @@ def test_reward_is_the_rl_reward_with_its_scale_and_terms():
     env.reset(seed=0)
     _, reward, _, _, info = env.step(_straight_plan(25.0))  # a jump from 10 m/s to 25 m/s: jerk
     assert info["reward_comfort"] < 0 and reward == pytest.approx(sum(v for k, v in info.items() if k.startswith("reward_")))
+
+
+@pytest.mark.parametrize("speed", [10.0, 6.0])
+def test_the_imitation_term_measures_the_executed_steps_against_the_log(speed):
+    """The log drives on at 10 m/s: holding 6 m/s falls 0.4 m further behind it every 10 Hz step."""
+    cfg = load_config(None, ["reward.imitation=0.1", "reward.imitation_m=10", "reward.safety=0"])
+    env = gym.make("magnified/LogReplay-v0", scenes=[straight_road_scene(ego_speed=10.0)], config=cfg)
+    env.reset(seed=0)
+    _, reward, _, _, info = env.step(_straight_plan(speed))
+    steps = env.unwrapped.replan_every
+    behind = (10.0 - speed) * 0.1 * np.arange(1, steps + 1)  # [m] at each executed step
+    assert info["reward_imitation"] == pytest.approx(-0.1 * np.minimum(behind / 10.0, 1.0).sum(), abs=1e-3)
+    assert reward == pytest.approx(info["reward_imitation"])
