@@ -10,7 +10,7 @@ start=$(date +%s)
 bash scripts/setup.sh
 . .venv/bin/activate
 export MPLBACKEND=Agg SDL_VIDEODRIVER=dummy
-DEMO=runs/demo
+DEMO=${DEMO:-runs/demo}              # where it all goes (DEMO=runs/other keeps a second demo beside the first)
 OPEN_SCENES=${OPEN_SCENES:-2000}     # open-loop eval scenes (the paired tests need many)
 CLOSED_SCENES=${CLOSED_SCENES:-500}  # closed-loop eval scenes
 SAMPLES=${SAMPLES:-2}                # sampled plans per scene scored open loop (the cost RLFT optimises)
