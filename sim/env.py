@@ -10,7 +10,7 @@ from gymnasium import spaces
 
 from magnified.config import Config, load_config
 from magnified.inputs.raster import render as render_raster
-from magnified.metrics.planning import road_edge_index, score_plans_against
+from magnified.metrics.planning import logged_future, road_edge_index, score_plans_against
 from magnified.policy.base import PlanResult
 from magnified.rl.rewards import Reward, WaypointCosts, plan_log_error, waypoint_costs
 from magnified.types.route import sample_route
@@ -140,10 +140,8 @@ class LogReplayEnv(gym.Env):
                                     road_edge_index(st.log.roadgraph))  # (1, n)
         pose = before.ego_pose()  # x, y, heading, speed before the segment
         route = st.log.route
-        steps = st.start + len(ego_xy) - n + 1 + np.arange(n)  # the segment's steps in the log
-        inside = steps < st.log.num_steps
-        at = np.minimum(steps, st.log.num_steps - 1)
-        log_error = plan_log_error(ego_xy[-n:], st.log.sdc_xy[at], inside & st.log.tracks.valid[sdc, at])
+        log_xy, log_valid = logged_future(st.log, len(ego_xy))  # the log from its start, as the drive's steps are
+        log_error = plan_log_error(ego_xy[-n:], log_xy[-n:], log_valid[-n:])
         wc = waypoint_costs(costs, 0, 1, plan_10hz=ego_xy[-n:], dt=st.dt,
                             route_xy=None if route is None else route.xy,
                             route_valid=None if route is None else route.valid,

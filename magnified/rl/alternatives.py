@@ -4,8 +4,9 @@ A waypoint "12.34, -3.21" is written as the tokens 12 .34 , -3 .21; the integer 
 the waypoint to the metre. For each of them the actor scores every other integer token whose value lies
 within `radius` metres of the sampled one, keeping the fraction and the rest of the plan: the ego box is
 put there at the waypoint's own time step, with the sampled plan's heading, against the logged agents and
-the road edges (and, with reward.imitation, against the logged ego at that step). The reward change of each alternative lets the learner take the expected gradient over that
-token's values in closed form (rl.counterfactual) instead of one sampled action's.
+the road edges (and, with reward.imitation, against the logged ego at that step). The reward change of each
+alternative lets the learner take the expected gradient over that token's values in closed form
+(rl.counterfactual) instead of one sampled action's.
 """
 from __future__ import annotations
 

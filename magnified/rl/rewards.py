@@ -132,9 +132,8 @@ class Reward:
     def imitation_rewards(self, xy: np.ndarray, log_xy: np.ndarray, log_valid: np.ndarray) -> np.ndarray:
         """The imitation term of positions xy (..., K, 2) against the log's (K, 2) at the same steps, valid (K,):
         (..., K), 0 where the term is off or the log invalid (how the counterfactual alternatives price it)."""
-        w = self.weights.get("imitation", 0.0)
-        err = np.linalg.norm(np.asarray(xy, np.float64) - np.asarray(log_xy, np.float64), axis=-1)
-        return -w * imitation_cost(np.where(np.asarray(log_valid, bool), err, np.nan), self.cfg.imitation_m)
+        return -self.weights.get("imitation", 0.0) * imitation_cost(plan_log_error(xy, log_xy, log_valid),
+                                                                    self.cfg.imitation_m)
 
     def waypoint_rewards(self, costs: WaypointCosts) -> RewardTerms:
         """Reward per waypoint (N,), 0 at invalid waypoints, with each term's share for logging."""
@@ -173,8 +172,8 @@ def waypoint_costs(costs: PlanCosts, row: int, steps_per_waypoint: int, plan_10h
                    initial_speed: float | None = None, initial_heading: float = 0.0,
                    origin_xy=(0.0, 0.0), log_error_10hz: np.ndarray | None = None) -> WaypointCosts:
     """WaypointCosts of plan `row` of `costs` (10 Hz); jerk, infeasibility and (with a route)
-    progress are filled in when its 10 Hz plan (T, 2) [m] is given, the imitation distance when its distance from the
-    log at each step (T,) [m] is (log_error, plan_log_error). Jerk and infeasibility are
+    progress are filled in when its 10 Hz plan (T, 2) [m] is given, log_error when the plan's distance from the log at
+    each step (T,) [m] is (plan_log_error). Jerk and infeasibility are
     judged at the waypoints' own rate (every `steps_per_waypoint` steps), so the kinks of a
     linearly upsampled plan do not count as spikes."""
     s = steps_per_waypoint
@@ -207,8 +206,8 @@ def waypoint_costs(costs: PlanCosts, row: int, steps_per_waypoint: int, plan_10h
 
 def plan_log_error(plan_10hz: np.ndarray, log_xy: np.ndarray, log_valid: np.ndarray,
                    plan_valid: np.ndarray | None = None) -> np.ndarray:
-    """Distance [m] (T,) of a 10 Hz path (T, 2) from the logged ego positions (T, 2) at the same steps; NaN where the
-    log (or the path, given plan_valid) is invalid."""
+    """Distance [m] (..., T) of a 10 Hz path (..., T, 2) from the logged ego positions (T, 2) at the same steps; NaN
+    where the log (or the path, given plan_valid) is invalid."""
     ok = np.asarray(log_valid, bool) & (True if plan_valid is None else np.asarray(plan_valid, bool))
     d = np.linalg.norm(np.asarray(plan_10hz, np.float64) - np.asarray(log_xy, np.float64), axis=-1)
     return np.where(ok, d, np.nan)
