@@ -76,13 +76,13 @@ class Drive:
         """The costs of `num_waypoints` waypoints of `s` steps from step `start`; the path's terms (route progress,
         jerk, infeasibility) only when `reward` uses them."""
         seg = segment_costs(self.costs, start, num_waypoints, s)
-        sl = slice(start, start + num_waypoints * s)
-        err = plan_log_error(self.path[1:][sl], self.log_xy[sl], self.log_valid[sl])
+        sl = slice(start, start + num_waypoints * s)  # steps start+1.. of the path (its row 0 is step 0)
+        path = self.path[1:][sl]
+        err = plan_log_error(path, self.log_xy[sl], self.log_valid[sl]) if reward.uses("imitation") else None
         if not reward.uses(*PATH_TERMS):
             return waypoint_costs(seg, 0, s, log_error_10hz=err)
-        return waypoint_costs(seg, 0, s, plan_10hz=self.path[start + 1:start + 1 + num_waypoints * s], dt=self.dt,
-                              route_xy=self.route.xy, route_valid=self.route.valid, origin_xy=self.path[start],
-                              log_error_10hz=err)
+        return waypoint_costs(seg, 0, s, plan_10hz=path, dt=self.dt, route_xy=self.route.xy,
+                              route_valid=self.route.valid, origin_xy=self.path[start], log_error_10hz=err)
 
 
 def segment_reward(drive: Drive, start: int, executed: int, reward: Reward, s: int) -> float:

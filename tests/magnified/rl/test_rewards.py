@@ -5,9 +5,7 @@ import pytest
 from magnified.config import RewardConfig
 from magnified.metrics.planning import score_plans
 from magnified.rl.rewards import (TERMS, Reward, RewardError, WaypointCosts, nearness, per_waypoint, plan_log_error,
-                               register_term,
-                               token_rewards,
-                               waypoint_costs)
+                                  register_term, token_rewards, waypoint_costs)
 from tests.fixtures import (AgentSpec, constant_velocity_plan, lead_braking_scene, logged_plan, scene_offroad_at,
                             scene_with_overlap_at, straight_road_scene)
 
