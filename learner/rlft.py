@@ -217,16 +217,20 @@ class RLFTWorker:
         for k, v in stats.items():
             tag = f"time/{k}" if k.startswith("time_") else f"diag/{k[5:]}" if k.startswith("diag_") else f"loss/{k}"
             writer.add_scalar(tag, v, s)
-        self.log_versions(writer, self.version_costs.add(rollouts, self.version))
+        sampled = [r for r in rollouts if r.decoding == ""]
+        median = [r for r in rollouts if r.decoding == "median"]  # actor.median_plans: what evaluation scores
+        self.log_versions(writer, self.version_costs.add(sampled, self.version))
         terms: Counter[str] = Counter()
-        for r in rollouts:
+        for r in sampled:
             terms.update(r.reward_terms)
         for k, v in terms.items():
-            writer.add_scalar(f"reward/{k}", v / len(rollouts), s)
-        writer.add_scalar("plans/overlap_rate", float(np.mean([(r.overlap_counts > 0).any() for r in rollouts])), s)
-        writer.add_scalar("plans/offroad_rate", float(np.mean([r.offroad.any() for r in rollouts])), s)
-        writer.add_scalar("plans/parse_ok_rate", float(np.mean([r.parse_ok for r in rollouts])), s)
-        writer.add_scalar("plans/return", float(np.mean([r.token_rewards.sum() for r in rollouts])), s)
+            writer.add_scalar(f"reward/{k}", v / len(sampled), s)
+        for prefix, rows in (("plans", sampled), ("median_plans", median)):
+            if rows:
+                writer.add_scalar(f"{prefix}/overlap_rate", float(np.mean([(r.overlap_counts > 0).any() for r in rows])), s)
+                writer.add_scalar(f"{prefix}/offroad_rate", float(np.mean([r.offroad.any() for r in rows])), s)
+                writer.add_scalar(f"{prefix}/parse_ok_rate", float(np.mean([r.parse_ok for r in rows])), s)
+                writer.add_scalar(f"{prefix}/return", float(np.mean([r.token_rewards.sum() for r in rows])), s)
         writer.add_histogram("intake/policy_lag", np.asarray(lags), s)
         writer.add_scalar("intake/policy_lag_mean", float(np.mean(lags)) if lags else 0.0, s)
         writer.add_scalar("intake/rollouts_per_s", rate, s)

@@ -254,15 +254,19 @@ def collect_branched_rollouts(planner: ModelPlanner, reward: Reward, scenes: lis
 
 
 def rollouts_per_scene(cfg: Config) -> int:
-    """Rollouts one scene gives: its samples, times the re-plans of a drive in closed loop."""
-    replans = -(-simulator.HORIZON_STEPS // cfg.actor.replan_every) if cfg.actor.mode == "closed_loop" else 1
-    return max(1, cfg.actor.samples_per_scene) * replans
+    """Rollouts one scene gives: its samples, times the re-plans of a drive in closed loop; open loop, its median
+    plan too with actor.median_plans."""
+    if cfg.actor.mode != "closed_loop":
+        return max(1, cfg.actor.samples_per_scene) + int(cfg.actor.median_plans)
+    return max(1, cfg.actor.samples_per_scene) * -(-simulator.HORIZON_STEPS // cfg.actor.replan_every)
 
 
 def collect(planner, reward: Reward, scenes: list[Scene], cfg: Config, *, run: str, actor_id: str,
             policy_version: int, seed: int, generator=None, batch_index: int = 0) -> list[RolloutData]:
     """The rollouts of cfg.actor.mode for `scenes`, cfg.actor.samples_per_scene samples each: the one entry
     the actor processes and the serial learner share."""
+    if cfg.actor.mode == "closed_loop" and cfg.actor.median_plans:
+        raise ConfigError("actor.median_plans works open loop only (a closed-loop drive executes sampled plans)")
     if cfg.actor.mode == "closed_loop" and cfg.actor.branching:
         if cfg.data.source == "highway":
             raise ConfigError("actor.branching forks the log simulator's state; a live highway-env episode can't be "
@@ -281,4 +285,4 @@ def collect(planner, reward: Reward, scenes: list[Scene], cfg: Config, *, run: s
                                                                                              actor=cfg.actor))
     return collect_rollouts(planner, reward, scenes, samples_per_scene=cfg.actor.samples_per_scene, run=run,
                             actor_id=actor_id, policy_version=policy_version, seed=seed, generator=generator,
-                            batch_index=batch_index)
+                            batch_index=batch_index, median_plans=cfg.actor.median_plans)

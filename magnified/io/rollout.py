@@ -15,10 +15,11 @@ import numpy as np
 from magnified.io.protos import load_messages
 from magnified.errors import MagnifiedError
 
-SCHEMA_VERSION = 4  # 2 added group_id and waypoint_token_ends; 3 the closed-loop fields (mode ... executed_xy);
-# 4 the counterfactual integer tokens (alt_positions, alt_token_ids, alt_reward_deltas)
-READABLE_VERSIONS = (1, 2, 3, 4)  # what the decoder accepts: old archives still read
+SCHEMA_VERSION = 5  # 2 added group_id and waypoint_token_ends; 3 the closed-loop fields (mode ... executed_xy);
+# 4 the counterfactual integer tokens (alt_positions, alt_token_ids, alt_reward_deltas); 5 decoding
+READABLE_VERSIONS = (1, 2, 3, 4, 5)  # what the decoder accepts: old archives still read
 MODES = ("", "closed_loop")  # a rollout's mode: "" is open loop
+DECODINGS = ("", "median")  # how its plan was decoded: "" sampled at rl.temperature, "median" the median plan
 PROTO_PATH = Path(__file__).resolve().parent / "protos" / "rollout.proto"
 
 # Every reason a rollout can be rejected for, in the order the decoder checks them.
@@ -85,6 +86,8 @@ class RolloutData:
     executed_xy (N, 2) float32 [m], the path driven on it at 10 Hz (same frame); open loop: "", "", 0, (0, 2).
     Schema 4: alt_positions, alt_token_ids (M,) int32 and alt_reward_deltas (M,) float32, the plan's reward change
     had alt_token_ids[m] been written at output position alt_positions[m] (magnified.rl.alternatives; M = 0 off).
+    Schema 5: decoding "" (sampled) or "median" (actor.median_plans: the median plan, which trains through its
+    alternatives only, never as a sample).
     """
 
     run: str
@@ -116,6 +119,7 @@ class RolloutData:
     alt_positions: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
     alt_token_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
     alt_reward_deltas: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    decoding: str = ""
 
     _DTYPES = {"raster": np.uint8, "prompt_ids": np.int32, "output_ids": np.int32, "sample_logprobs": np.float32,
                "token_rewards": np.float32, "waypoints": np.float32, "overlap_counts": np.int32, "offroad": bool,
@@ -162,6 +166,8 @@ class RolloutData:
             raise ValueError("RolloutData.alt_positions must lie within the output tokens")
         if self.mode not in MODES:
             raise ValueError(f"RolloutData.mode is {self.mode!r}, expected one of {MODES}")
+        if self.decoding not in DECODINGS:
+            raise ValueError(f"RolloutData.decoding is {self.decoding!r}, expected one of {DECODINGS}")
 
     def equals(self, other: RolloutData) -> bool:
         """Field-by-field equality (arrays compared exactly, NaN equal to NaN)."""
@@ -192,7 +198,7 @@ class RolloutData:
             replan_index=int(self.replan_index), executed_xy=_le(self.executed_xy, "<f4"),
             num_executed=self.executed_xy.shape[0], alt_positions=_le(self.alt_positions, "<i4"),
             alt_token_ids=_le(self.alt_token_ids, "<i4"), alt_reward_deltas=_le(self.alt_reward_deltas, "<f4"),
-            num_alternatives=self.alt_positions.shape[0])
+            num_alternatives=self.alt_positions.shape[0], decoding=self.decoding)
         msg.reward_terms.update(self.reward_terms)
         return msg
 
@@ -326,7 +332,7 @@ def _from_proto(m, limits: RolloutLimits) -> RolloutData:
     _check(m.schema_version in READABLE_VERSIONS, "schema_version",
            f"schema_version {m.schema_version}, expected one of {READABLE_VERSIONS}")
     # Sizes first: nothing below allocates more than the limits allow.
-    for name in ("run", "actor_id", "scene_id", "group_id", "mode", "episode_id"):
+    for name in ("run", "actor_id", "scene_id", "group_id", "mode", "episode_id", "decoding"):
         _check(len(getattr(m, name)) <= _MAX_NAME_CHARS, "oversized", f"{name} longer than {_MAX_NAME_CHARS}")
     _check(len(m.parse_status) <= _MAX_STATUS_CHARS, "oversized", "parse_status too long")
     _check(max(m.raster_height, m.raster_width) <= limits.max_raster_px, "oversized",
@@ -341,6 +347,7 @@ def _from_proto(m, limits: RolloutLimits) -> RolloutData:
     _check(m.num_alternatives <= _MAX_ALTERNATIVES * limits.max_output_tokens, "oversized",
            f"num_alternatives {m.num_alternatives} beyond limit")
     _check(m.mode in MODES, "decode", f"mode {m.mode!r}, expected one of {MODES}")
+    _check(m.decoding in DECODINGS, "decode", f"decoding {m.decoding!r}, expected one of {DECODINGS}")
     _check(len(m.reward_terms) <= _MAX_REWARD_TERMS, "oversized", "too many reward terms")
     _check(all(len(k) <= _MAX_NAME_CHARS for k in m.reward_terms), "oversized", "reward term name too long")
     # Lengths.
@@ -384,4 +391,4 @@ def _from_proto(m, limits: RolloutLimits) -> RolloutData:
         ego_box=ego_box, agent_boxes=agent_boxes, reward_terms=dict(m.reward_terms),
         created_unix_ns=m.created_unix_ns, group_id=m.group_id, waypoint_token_ends=ends, mode=m.mode,
         episode_id=m.episode_id, replan_index=m.replan_index, executed_xy=executed_xy, alt_positions=alt_positions,
-        alt_token_ids=alt_token_ids, alt_reward_deltas=alt_reward_deltas)
+        alt_token_ids=alt_token_ids, alt_reward_deltas=alt_reward_deltas, decoding=m.decoding)

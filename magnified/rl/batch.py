@@ -23,6 +23,8 @@ class RLBatch:
     waypoint_ends (B, K) int64 and waypoint_ends_valid (B, K) bool: the token of each waypoint's reward
     alt_positions, alt_token_ids (B, M) int64, alt_reward_deltas (B, M) float32, alt_valid (B, M) bool: each row's
     counterfactual integer tokens (RolloutData.alt_*), right-padded
+    sampled (B,) bool: the row's plan was sampled; a median plan (RolloutData.decoding "median") trains through its
+    alternatives and the KL only
     """
 
     images: torch.Tensor
@@ -40,6 +42,7 @@ class RLBatch:
     alt_token_ids: torch.Tensor
     alt_reward_deltas: torch.Tensor
     alt_valid: torch.Tensor
+    sampled: torch.Tensor
 
     def to(self, device) -> "RLBatch":
         return RLBatch(**{k: v.to(device) for k, v in self.__dict__.items()})
@@ -74,7 +77,9 @@ def rollouts_to_batch(rollouts: list[RolloutData], pad_id: int) -> RLBatch:
         alt_pos[i, :n], alt_ids[i, :n], alt_delta[i, :n] = r.alt_positions, r.alt_token_ids, r.alt_reward_deltas
         alt_ok[i, :n] = True
     names: dict[str, int] = {}
-    group = np.array([names.setdefault(r.group_id or f"row {i}", len(names)) for i, r in enumerate(rollouts)])
+    # a median plan is never part of its scene's group of samples: a group of its own
+    group = np.array([names.setdefault(r.group_id if r.group_id and r.decoding != "median" else f"row {i}", len(names))
+                      for i, r in enumerate(rollouts)])
     images = np.stack([r.raster for r in rollouts])
     return RLBatch(
         images=torch.from_numpy(images), prompt_ids=torch.from_numpy(prompt), prompt_mask=torch.from_numpy(pmask),
@@ -85,6 +90,7 @@ def rollouts_to_batch(rollouts: list[RolloutData], pad_id: int) -> RLBatch:
         waypoint_ends_valid=torch.from_numpy(ends_ok), alt_positions=torch.from_numpy(alt_pos),
         alt_token_ids=torch.from_numpy(alt_ids), alt_reward_deltas=torch.from_numpy(alt_delta),
         alt_valid=torch.from_numpy(alt_ok),
+        sampled=torch.tensor([r.decoding != "median" for r in rollouts], dtype=torch.bool),
     )
 
 

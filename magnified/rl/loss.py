@@ -201,6 +201,7 @@ def rl_loss(
     waypoint_ends_valid: torch.Tensor | None = None,
     rows: Rows | None = None,
     pg_mask: torch.Tensor | None = None,
+    sampled: torch.Tensor | None = None,
     counterfactual: float = 0.0,
     alternatives: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
 ) -> RLLoss:
@@ -217,6 +218,8 @@ def rl_loss(
     needs group (B,), waypoint_ends (B, K), waypoint_ends_valid (B, K)) | group_value (group, and A = Q - V for
     a row alone in its group); advantage_norm: batch | none | group
     pg_mask (B, L) bool: the tokens the policy gradient acts on (default: all); the KL and value terms cover all
+    sampled (B,) bool: rows whose plans were sampled (default: all). The others (median plans) take no part in the
+    advantages, the policy gradient or the value loss: they train through the counterfactual term and the KL only
     counterfactual: weight of the closed-form expected policy gradient over the alternatives (positions, token
     ids, reward deltas, valid; each (B, M)), divided by the advantages' scale and added to the policy gradient
     rows: the batch is this rank's equal share of a data-parallel batch: the advantages come from the whole
@@ -232,12 +235,13 @@ def rl_loss(
     logp, logp_all = token_logprobs(logits, actions)  # (B, L), (B, L, V)
 
     returns = rewards_to_go(rewards.float(), mask, gamma)  # (B, L)
+    pg_rows_mask = mask if sampled is None else mask & sampled[:, None]  # (B, L) the sampled plans' tokens
     if rows is None:
-        adv_raw, adv = advantages(returns, values.detach().float(), mask, group, waypoint_ends, waypoint_ends_valid,
-                                  baseline=baseline, advantage_norm=advantage_norm)  # (B, L), (B, L)
-        scale = advantage_scale(adv_raw, maskf, advantage_norm)
+        adv_raw, adv = advantages(returns, values.detach().float(), pg_rows_mask, group, waypoint_ends,
+                                  waypoint_ends_valid, baseline=baseline, advantage_norm=advantage_norm)  # (B, L)
+        scale = advantage_scale(adv_raw, pg_rows_mask.float(), advantage_norm)
     else:  # whitening and group baselines span the whole batch: computed on it, then cut to this rank's rows
-        whole = [rows.whole(x) for x in (returns, values.detach().float(), mask, group, waypoint_ends,
+        whole = [rows.whole(x) for x in (returns, values.detach().float(), pg_rows_mask, group, waypoint_ends,
                                          waypoint_ends_valid)]
         whole_raw, whole_adv = advantages(*whole, baseline=baseline, advantage_norm=advantage_norm)
         scale = advantage_scale(whole_raw, whole[2].float(), advantage_norm)
@@ -247,14 +251,15 @@ def rl_loss(
     if importance_clip > 0 and behaviour_logprobs is not None:
         weight = torch.exp(logp.detach() - behaviour_logprobs.float()).clamp(max=importance_clip)
 
-    surrogate = weight * logp * adv * (maskf if pg_mask is None else maskf * pg_mask.float())  # (B, L)
+    pg_maskf = pg_rows_mask.float() if pg_mask is None else pg_rows_mask.float() * pg_mask.float()  # (B, L)
+    surrogate = weight * logp * adv * pg_maskf  # (B, L)
     pg_rows = -surrogate.sum(-1) / batch  # (B,)
     if counterfactual > 0 and alternatives is not None:
         pg_rows = pg_rows - counterfactual * counterfactual_rows(logp_all, *alternatives) / scale / batch
     pg = pg_rows.sum()
     kl_tok = kl_to_reference(logits, ref_logits, actions, kl_estimator) * maskf  # (B, L)
     kl = kl_tok.sum() / batch
-    value = (((values.float() - returns) ** 2) * maskf).sum() / batch
+    value = (((values.float() - returns) ** 2) * pg_rows_mask.float()).sum() / batch
     penalty = alpha * kl + value_coef * value
     total = (1.0 - alpha) * pg + penalty
 
@@ -268,6 +273,7 @@ def rl_loss(
         mean_return=((returns[:, 0]).mean()).detach(),
         mean_advantage_raw=((adv_raw.sum() / n)).detach(),
         importance_weight_mean=((weight * maskf).sum() / n).detach(),
-        informative_groups=informative_fraction(returns[:, 0], group) if group is not None else 0.0,
+        informative_groups=0.0 if group is None else informative_fraction(
+            returns[:, 0] if sampled is None else returns[sampled, 0], group if sampled is None else group[sampled]),
         pg_rows=pg_rows, penalty=penalty,
     )

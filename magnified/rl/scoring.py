@@ -1,11 +1,12 @@
 """Score a sampled plan against its scene: per-waypoint costs, token-level rewards, the Rollout record."""
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
-from magnified.config import Config
+from magnified.config import Config, ConfigError
 from magnified.metrics.planning import PlanCosts, logged_future, score_plans
 from magnified.policy.base import PlanResult
 from magnified.rl.alternatives import Alternatives, alternatives, integer_tokens
@@ -93,25 +94,36 @@ def to_rollout(scene: Scene, plan: PlanResult, scored: ScoredPlan, *, run: str, 
 
 def collect_rollouts(planner, reward: Reward, scenes: list[Scene], *, samples_per_scene: int, run: str,
                      actor_id: str, policy_version: int, seed: int, generator=None,
-                     batch_index: int = 0) -> list[RolloutData]:
+                     batch_index: int = 0, median_plans: bool = False) -> list[RolloutData]:
     """Sample `samples_per_scene` plans per scene with the planner's sampling temperature and score them.
 
     The one sampling-and-scoring path, shared by the actor processes and the learner's serial mode.
     Scenes may be in any frame; each is moved to its SDC's ego frame at t0 first. The plans of one scene
     share the group id "<actor_id>:<batch_index>:<scene's position>" (the caller counts its batches).
     With rl.counterfactual > 0 each rollout carries its counterfactual integer tokens (magnified.rl.alternatives).
+    With `median_plans`, each scene's median plan (the one evaluation scores) follows its samples, decoding
+    "median" and its scene's group id: it trains through its alternatives only (RLBatch.sampled).
     """
-    scenes = [with_route(s).in_ego_frame() for s in scenes]
-    plans = planner.plan(scenes, greedy=False, temperature=planner.cfg.rl.temperature, generator=generator,
-                         samples=samples_per_scene)  # each scene encoded once for its group
-    egos = [s for s in scenes for _ in range(samples_per_scene)]
     cfg = planner.cfg
+    if median_plans and cfg.rl.counterfactual <= 0:
+        raise ConfigError("actor.median_plans trains the median plan through its counterfactual alternatives: "
+                          "set rl.counterfactual > 0")
+    scenes = [with_route(s).in_ego_frame() for s in scenes]
+    plans = planner.plan(scenes, greedy=False, temperature=cfg.rl.temperature, generator=generator,
+                         samples=samples_per_scene)  # each scene encoded once for its group
+    rows = [(i // samples_per_scene, p, "") for i, p in enumerate(plans)]
+    if median_plans:  # each after its scene's samples, so a cut at a scene's end keeps both
+        medians = planner.plan(scenes, greedy=True)
+        rows = [row for j, p in enumerate(medians)
+                for row in rows[j * samples_per_scene:(j + 1) * samples_per_scene] + [(j, p, "median")]]
     table = integer_tokens(planner.tokenizer) if cfg.rl.counterfactual > 0 else None
     out = []
-    for i, (s, p) in enumerate(zip(egos, plans)):
+    for j, p, decoding in rows:
+        s = scenes[j]
         scored = score_plan(s, p, cfg, reward)
         alts = None if table is None else alternatives(s, p, reward, table, cfg.rl.counterfactual_radius,
                                                        cfg.trajectory.sim_hz)
-        out.append(to_rollout(s, p, scored, run=run, actor_id=actor_id, policy_version=policy_version, seed=seed,
-                              group_id=f"{actor_id}:{batch_index}:{i // samples_per_scene}", alts=alts))
+        out.append(dataclasses.replace(
+            to_rollout(s, p, scored, run=run, actor_id=actor_id, policy_version=policy_version, seed=seed,
+                       group_id=f"{actor_id}:{batch_index}:{j}", alts=alts), decoding=decoding))
     return out

@@ -39,22 +39,26 @@ class Shift:
         return self.difference / abs(self.first) if self.first else float("nan")
 
 
-def units(rollouts) -> dict[str, np.ndarray]:
-    """One row per group of plans (a rollout without a group id is its own): the group's mean policy version
-    and its mean overlap indicator, off-road indicator and return."""
+def units(rollouts, decoding: str = "") -> dict[str, np.ndarray]:
+    """One row per group of plans (a rollout without a group id is its own) decoded as `decoding` ("": the
+    sampled plans, "median": actor.median_plans' median plans): the group's mean policy version and its mean
+    overlap indicator, off-road indicator and return."""
     groups: dict[str, list] = defaultdict(list)
     for i, r in enumerate(rollouts):
+        if r.decoding != decoding:
+            continue
         groups[f"{r.actor_id}/{r.group_id}" if r.group_id else f"#{i}"].append(
             (r.policy_version, float((r.overlap_counts > 0).any()), float(r.offroad.any()), float(r.token_rewards.sum())))
     rows = np.array([np.mean(g, axis=0) for g in groups.values()]).reshape(-1, 4)
     return {"version": rows[:, 0], "overlap_rate": rows[:, 1], "offroad_rate": rows[:, 2], "return": rows[:, 3]}
 
 
-def trend(rollouts, bins: int = 5) -> dict:
-    """Per-bin means and the last bin against the first (see the module docstring)."""
-    u = units(list(rollouts))
+def trend(rollouts, bins: int = 5, decoding: str = "") -> dict:
+    """Per-bin means and the last bin against the first (see the module docstring), of the plans decoded as
+    `decoding` (see units)."""
+    u = units(list(rollouts), decoding)
     if len(u["version"]) == 0:
-        raise ValueError("the archive holds no rollouts")
+        raise ValueError(f"the archive holds no {'median' if decoding else 'sampled'} plans")
     lo, hi = float(u["version"].min()), float(u["version"].max())
     edges = np.linspace(lo, hi, bins + 1)
     index = np.clip(np.searchsorted(edges, u["version"], side="right") - 1, 0, bins - 1)
@@ -122,8 +126,8 @@ def trend_line(label: str, t: dict) -> str:
             + ("; ".join(parts) if parts else "too few versions to compare"))
 
 
-def format_trend(t: dict, source: str) -> str:
-    lines = [f"sampled cost by policy version, {source}: {t['units']} groups of plans, versions "
+def format_trend(t: dict, source: str, what: str = "sampled plans") -> str:
+    lines = [f"cost of the {what} by policy version, {source}: {t['units']} groups of plans, versions "
              f"{t['versions'][0]:.0f}..{t['versions'][1]:.0f}",
              f"{'versions':>12} {'groups':>7} {'overlap':>8} {'off-road':>9} {'return':>8}"]
     for b in t["bins"]:
@@ -146,18 +150,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("path", help="an archive file, RUN/rollouts or RUN")
     parser.add_argument("--bins", type=int, default=5, help="equal-width bins of policy version (default 5)")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
+    parser.add_argument("--median", action="store_true",
+                        help="the median plans (actor.median_plans), the ones evaluation scores, not the samples")
     args = parser.parse_args(argv)
     if args.bins < 2:
         parser.error("--bins must be at least 2")
     try:
-        t = trend(iter_archive(args.path), args.bins)
+        t = trend(iter_archive(args.path), args.bins, "median" if args.median else "")
     except (ArchiveError, ValueError) as e:
         print(f"error: {args.path}: {e}", file=sys.stderr)
         return 2
     if args.json:
         print(json.dumps(to_json(t), indent=1))
     else:
-        print(format_trend(t, args.path))
+        print(format_trend(t, args.path, "median plans" if args.median else "sampled plans"))
     return 0
 
 

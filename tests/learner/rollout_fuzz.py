@@ -92,7 +92,7 @@ def _truncated(m, rng, t):
 
 
 def _wrong_schema(m, rng, t):
-    m.schema_version = int(rng.choice([0, 5, 6, 255, 2**32 - 1]))  # none of READABLE_VERSIONS (1, 2, 3, 4)
+    m.schema_version = int(rng.choice([0, 6, 7, 255, 2**32 - 1]))  # none of READABLE_VERSIONS (1, ..., 5)
     return m.SerializeToString(), "schema_version"
 
 

@@ -99,3 +99,15 @@ def test_serial_rlft_on_branched_closed_loop_drives_with_informative_scenes(tiny
         groups.setdefault(r.group_id, []).append(r)
     assert all(len(g) == 2 and len({(r.episode_id, r.replan_index) for r in g}) == 1 for g in groups.values())
     assert read_state(latest_checkpoint(tmp_path / "b"))["step"] == 2
+
+
+def test_serial_rlft_with_median_plans_archives_them_beside_the_samples(tiny, tmp_path):
+    root, init = tiny
+    serial(root, init, tmp_path / "m", 2, "--set", "rl.counterfactual=3", "--set", "actor.median_plans=true",
+           "--set", "rl.batch_size=6", "--set", "actor.samples_per_scene=2")
+    rollouts = list(iter_archive(tmp_path / "m" / "rollouts"))
+    assert [r.decoding for r in rollouts] == ["", "", "median"] * 4  # 2 steps of 2 scenes: K = 2 samples + 1
+    median = [r for r in rollouts if r.decoding == "median"]
+    assert all(len(r.alt_positions) > 0 for r in median) and len({r.group_id for r in median}) == 4
+    proc = run("-m", "magnified.rl.trend", str(tmp_path / "m"), "--median", "--bins", "2")
+    assert "4 groups of plans" in proc.stdout

@@ -213,7 +213,7 @@ def test_schema_4_carries_the_alternatives_and_schema_3_still_reads():
 
     r = replace(example_rollout(7), alt_positions=np.array([0, 0, 2], np.int32),
                 alt_token_ids=np.array([5, 6, 7], np.int32), alt_reward_deltas=np.array([0.0, -0.5, 0.25], np.float32))
-    assert SCHEMA_VERSION == 4
+    assert SCHEMA_VERSION >= 4
     back = RolloutData.from_proto(r.to_proto(), RolloutLimits(vocab_size=512))
     assert back.equals(r) and back.alt_reward_deltas.tolist() == [0.0, -0.5, 0.25]
     old = example_rollout(7).to_proto()  # as a schema-3 writer sent it: no alternatives
@@ -232,3 +232,24 @@ def test_schema_4_carries_the_alternatives_and_schema_3_still_reads():
         assert e.value.reason == reason, field
     with pytest.raises(ValueError, match="alt_token_ids"):
         replace(r, alt_token_ids=np.array([5], np.int32))
+
+
+def test_schema_5_carries_the_decoding_and_schema_4_still_reads():
+    from dataclasses import replace
+
+    from magnified.io.rollout import SCHEMA_VERSION, RolloutData, RolloutLimits, RolloutRejected
+
+    r = replace(example_rollout(8), decoding="median")
+    assert SCHEMA_VERSION == 5
+    back = RolloutData.from_proto(r.to_proto(), RolloutLimits())
+    assert back.equals(r) and back.decoding == "median"
+    old = example_rollout(8).to_proto()  # as a schema-4 writer sent it: no decoding
+    old.schema_version = 4
+    assert RolloutData.from_proto(old, RolloutLimits()).decoding == ""
+    bad = r.to_proto()
+    bad.decoding = "greedy"
+    with pytest.raises(RolloutRejected) as e:
+        RolloutData.from_proto(bad, RolloutLimits())
+    assert e.value.reason == "decode"
+    with pytest.raises(ValueError, match="decoding"):
+        replace(r, decoding="beam")

@@ -166,3 +166,38 @@ def test_the_counterfactual_term_adds_to_the_policy_gradient_and_vanishes_withou
     assert off.pg.item() == plain.pg.item() == flat.pg.item()
     assert on.pg.item() == pytest.approx(plain.pg.item() - 2.0 * extra.item(), abs=1e-6)
     assert on.kl.item() == plain.kl.item()
+
+
+def test_a_median_row_trains_through_its_alternatives_and_the_kl_only():
+    """Rows not sampled (actor.median_plans) leave the sampled rows' whitened advantages, the policy gradient and the
+    value loss as they were, and add their counterfactual term and their KL."""
+    logits, ref, actions, rewards, mask, _ = two_plans(3)
+    kw = dict(alpha=0.5, value_coef=1.0, baseline="group", advantage_norm="batch", group=torch.tensor([0, 0, 1]),
+              waypoint_ends=torch.tensor([[1], [1], [1]]), waypoint_ends_valid=torch.ones(3, 1, dtype=torch.bool))
+    values = torch.randn(3, 3)
+    all_logits = torch.cat([logits.detach(), torch.randn(1, 3, 4)])
+    rest = (torch.cat([ref, torch.randn(1, 3, 4)]), values, torch.cat([actions, actions[:1]]),
+            torch.cat([rewards, torch.tensor([[5.0, 0.0, 0.0]])]), torch.cat([mask, mask[:1]]))
+    sampled = torch.tensor([True, True, False])
+    pair = rl_loss(logits, ref, values[:2], actions, rewards, mask,
+                   **{**kw, "group": kw["group"][:2], "waypoint_ends": kw["waypoint_ends"][:2],
+                      "waypoint_ends_valid": kw["waypoint_ends_valid"][:2]})
+    ids = (torch.tensor([[0, 0], [0, 0], [1, 1]]), torch.tensor([[1, 2], [1, 2], [3, 2]]))
+    none = (torch.zeros(3, 2), torch.zeros(3, 2, dtype=torch.bool))
+    priced_alts = (torch.tensor([[0.0, 0.0], [0.0, 0.0], [-1.0, 0.0]]), torch.tensor([[False] * 2] * 2 + [[True] * 2]))
+
+    def run(alts, flag=sampled):
+        leaf = all_logits.clone().requires_grad_(True)
+        out = rl_loss(leaf, *rest, sampled=flag, counterfactual=1.0, alternatives=ids + alts, **kw)
+        out.total.backward()
+        return out, leaf.grad
+
+    quiet, g_quiet = run(none)
+    assert torch.allclose(quiet.pg_rows[:2] * 3, pair.pg_rows * 2, atol=1e-6) and quiet.pg_rows[2] == 0
+    assert quiet.value.item() * 3 == pytest.approx(pair.value.item() * 2, rel=1e-5)
+    assert quiet.kl.item() * 3 > pair.kl.item() * 2 and g_quiet[2].abs().max() > 0  # the median row's KL counts
+    priced, g_priced = run(priced_alts)
+    extra = g_priced - g_quiet  # only the median row's alternatives' position moves: mass off the costly token 3
+    assert extra[2, 1, 3] > 0 > extra[2, 1, 2] and extra[:2].abs().max() == 0 and extra[2, [0, 2]].abs().max() == 0
+    unflagged, _ = run(none, None)  # as a sample, its zero advantages would join the whitening and the value loss
+    assert not torch.allclose(unflagged.pg_rows[:2], quiet.pg_rows[:2]) and unflagged.value != quiet.value

@@ -42,3 +42,42 @@ def test_the_imitation_term_prices_a_sampled_plans_distance_from_the_log(speed):
     behind = np.minimum((10.0 - speed) * np.arange(1, 17) / 2 / 10.0, 1.0)  # waypoint k lags the log by (10 - v) k/2 m
     assert r.reward_terms["imitation"] == pytest.approx(-0.1 * behind.sum(), abs=1e-4)
     assert r.reward_terms["overlap"] == 0.0 and r.reward_terms["offroad"] == 0.0
+
+
+class TwoMindedPolicy(ScriptedPolicy):
+    """Writes one text when sampling and another when decoding the median plan."""
+
+    def __init__(self, tokenizer, sampled: str, median: str):
+        super().__init__(tokenizer, sampled)
+        self.sampled_ids, self.median_ids = self.ids, ScriptedPolicy(tokenizer, median).ids
+
+    def sample(self, *args, greedy, **kw):
+        self.ids = self.median_ids if greedy else self.sampled_ids
+        return super().sample(*args, greedy=greedy, **kw)
+
+
+def test_median_plans_follow_the_samples_with_their_alternatives_and_train_outside_the_group():
+    from magnified.config import ConfigError
+    from magnified.rl.batch import rollouts_to_batch
+
+    cfg = load_config(None, ["rl.counterfactual=3"])
+    tok = build_tokenizer(cfg.tokenizer)
+    fast, slow = (np.stack([np.arange(1, 17) * v / 2, np.zeros(16)], axis=1) for v in (10.0, 6.0))
+    planner = ModelPlanner(TwoMindedPolicy(tok, encode_plan(fast), encode_plan(slow)), tok, cfg)
+    scenes = [straight_road_scene(ego_speed=10.0), straight_road_scene(ego_speed=10.0, yaw=0.7)]
+    kw = dict(samples_per_scene=2, run="r", actor_id="a", policy_version=3, seed=0, batch_index=5)
+    out = collect_rollouts(planner, Reward(cfg.reward), scenes, median_plans=True, **kw)
+    assert [r.decoding for r in out] == ["", "", "median"] * 2  # each scene's median plan after its samples
+    assert [r.group_id for r in out] == ["a:5:0"] * 3 + ["a:5:1"] * 3
+    np.testing.assert_allclose(out[5].waypoints, slow, atol=0.01)
+    np.testing.assert_allclose(out[0].waypoints, fast, atol=0.01)
+    assert all(len(r.alt_positions) > 0 for r in out)
+    batch = rollouts_to_batch(out, tok.pad_id)
+    assert batch.sampled.tolist() == [True, True, False] * 2
+    g = batch.group.tolist()
+    assert g[0] == g[1] != g[3] == g[4] and len(set(g)) == 4  # each median plan is a group of its own
+    assert len(collect_rollouts(planner, Reward(cfg.reward), scenes, **kw)) == 4  # off by default
+    plain = load_config()
+    with pytest.raises(ConfigError, match="rl.counterfactual"):
+        collect_rollouts(ModelPlanner(planner.policy, tok, plain), Reward(plain.reward), scenes, median_plans=True,
+                         **kw)

@@ -49,3 +49,19 @@ def test_the_command_prints_the_table_and_refuses_an_empty_archive(tmp_path):
     out = subprocess.run([sys.executable, "-m", "magnified.rl.trend", str(tmp_path / "empty")],
                          capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 2 and out.stderr.startswith("error: ") and len(out.stderr.strip().splitlines()) == 1
+
+
+def test_median_plans_are_their_own_trend_and_stay_out_of_the_samples(tmp_path):
+    import dataclasses
+
+    sampled = [plan(v, g, False) for v in (0, 4) for g in range(3)]
+    median = [dataclasses.replace(plan(v, g, v == 0), decoding="median") for v in (0, 4) for g in range(3)]
+    path = archive(tmp_path / "run", sampled + median)
+    assert trend(iter_archive(path))["last_vs_first"]["overlap_rate"].first == 0.0
+    t = trend(iter_archive(path), decoding="median")
+    assert t["units"] == 6 and (t["last_vs_first"]["overlap_rate"].first, t["bins"][-1]["overlap_rate"]) == (1.0, 0.0)
+    out = subprocess.run([sys.executable, "-m", "magnified.rl.trend", str(path.parent), "--median", "--bins", "2"],
+                         capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0 and "median plans" in out.stdout and "overlap_rate 1.000 -> 0.000" in out.stdout
+    with pytest.raises(ValueError, match="no median plans"):
+        trend(iter_archive(archive(tmp_path / "plain", sampled)), decoding="median")

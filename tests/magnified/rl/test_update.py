@@ -160,6 +160,7 @@ def test_diagnostics_keep_the_update_and_report_the_cosine(tiny):
     rows = torch.tensor([0, 1, 0, 1, 2, 3, 2, 3])
     same = dataclasses.replace(twice, **{k: getattr(twice, k)[rows] for k in (
         "images", "prompt_ids", "prompt_mask", "actions", "mask", "rewards", "behaviour_logprobs",
-        "policy_versions", "waypoint_ends", "waypoint_ends_valid")}, group=torch.tensor([0, 0, 1, 1, 2, 2, 3, 3]))
+        "policy_versions", "waypoint_ends", "waypoint_ends_valid", "sampled")},
+        group=torch.tensor([0, 0, 1, 1, 2, 2, 3, 3]))
     stats = fresh(cfg, tok, diagnostics_every=1).step(same)
     assert stats["diag_pg_cosine_halves"] == pytest.approx(1.0, abs=1e-4)
