@@ -52,6 +52,22 @@ def test_learner_and_two_actors_train_and_archive(tiny_run, tmp_path):
     assert list((out / "tb").glob("events.out.tfevents.*")), "TensorBoard events written"
 
 
+def test_median_plans_cross_the_wire_from_both_actors(tiny_run, tmp_path):
+    root, init = tiny_run
+    port, out = free_port(), tmp_path / "median"
+    both = ("--set", "rl.counterfactual=3", "--set", "actor.median_plans=true")
+    learner = start_learner(root, init, out, port, 3, "--set", "rl.min_actors=2", *both)
+    actors = start_actors(root, port, 2, *both)
+    try:
+        log = finish(learner, 240)
+        assert learner.returncode == 0, log[-3000:]
+        finish(actors, 60)
+    finally:
+        stop(learner), stop(actors)
+    median = [r for r in iter_archive(out / "rollouts") if r.decoding == "median"]
+    assert len({r.actor_id for r in median}) == 2 and all(len(r.alt_positions) for r in median)
+
+
 def test_closed_loop_learner_and_two_actors(tiny_run, tmp_path):
     """actor.mode = closed_loop over Zenoh: every archived rollout is one re-plan of a simulated drive, and
     its executed segment is what the simulator drove (waypoint dynamics follow the plan exactly)."""
