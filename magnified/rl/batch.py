@@ -77,9 +77,10 @@ def rollouts_to_batch(rollouts: list[RolloutData], pad_id: int) -> RLBatch:
         alt_pos[i, :n], alt_ids[i, :n], alt_delta[i, :n] = r.alt_positions, r.alt_token_ids, r.alt_reward_deltas
         alt_ok[i, :n] = True
     names: dict[str, int] = {}
+    sampled = [r.decoding != "median" for r in rollouts]
     # a median plan is never part of its scene's group of samples: a group of its own
-    group = np.array([names.setdefault(r.group_id if r.group_id and r.decoding != "median" else f"row {i}", len(names))
-                      for i, r in enumerate(rollouts)])
+    group = np.array([names.setdefault(r.group_id if r.group_id and s else f"row {i}", len(names))
+                      for i, (r, s) in enumerate(zip(rollouts, sampled))])
     images = np.stack([r.raster for r in rollouts])
     return RLBatch(
         images=torch.from_numpy(images), prompt_ids=torch.from_numpy(prompt), prompt_mask=torch.from_numpy(pmask),
@@ -90,7 +91,7 @@ def rollouts_to_batch(rollouts: list[RolloutData], pad_id: int) -> RLBatch:
         waypoint_ends_valid=torch.from_numpy(ends_ok), alt_positions=torch.from_numpy(alt_pos),
         alt_token_ids=torch.from_numpy(alt_ids), alt_reward_deltas=torch.from_numpy(alt_delta),
         alt_valid=torch.from_numpy(alt_ok),
-        sampled=torch.tensor([r.decoding != "median" for r in rollouts], dtype=torch.bool),
+        sampled=torch.tensor(sampled, dtype=torch.bool),
     )
 
 

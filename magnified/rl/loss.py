@@ -251,8 +251,7 @@ def rl_loss(
     if importance_clip > 0 and behaviour_logprobs is not None:
         weight = torch.exp(logp.detach() - behaviour_logprobs.float()).clamp(max=importance_clip)
 
-    pg_maskf = pg_rows_mask.float() if pg_mask is None else pg_rows_mask.float() * pg_mask.float()  # (B, L)
-    surrogate = weight * logp * adv * pg_maskf  # (B, L)
+    surrogate = weight * logp * adv * (pg_rows_mask if pg_mask is None else pg_rows_mask & pg_mask).float()  # (B, L)
     pg_rows = -surrogate.sum(-1) / batch  # (B,)
     if counterfactual > 0 and alternatives is not None:
         pg_rows = pg_rows - counterfactual * counterfactual_rows(logp_all, *alternatives) / scale / batch
@@ -264,6 +263,7 @@ def rl_loss(
     total = (1.0 - alpha) * pg + penalty
 
     n = maskf.sum().clamp(min=1)
+    keep = slice(None) if sampled is None else sampled  # the sampled rows
     with torch.no_grad():  # a diagnostic: no graph over (B, L, V)
         entropy = -(logp_all.exp() * logp_all).sum(-1)  # (B, L)
     return RLLoss(
@@ -273,7 +273,6 @@ def rl_loss(
         mean_return=((returns[:, 0]).mean()).detach(),
         mean_advantage_raw=((adv_raw.sum() / n)).detach(),
         importance_weight_mean=((weight * maskf).sum() / n).detach(),
-        informative_groups=0.0 if group is None else informative_fraction(
-            returns[:, 0] if sampled is None else returns[sampled, 0], group if sampled is None else group[sampled]),
+        informative_groups=0.0 if group is None else informative_fraction(returns[keep, 0], group[keep]),
         pg_rows=pg_rows, penalty=penalty,
     )
