@@ -16,7 +16,8 @@ from magnified.rl.batch import rollouts_to_batch, shuffle_rewards
 from magnified.rl.diagnostics import VersionCosts
 from magnified.rl.update import RLFTLearner, frozen_copy, reset_value_head
 from magnified.io.archive import ArchiveWriter
-from magnified.io.checkpoint import checkpoint_dir, latest_checkpoint, load_optimizer_state, read_state, save_checkpoint
+from magnified.io.checkpoint import (checkpoint_dir, latest_checkpoint, load_optimizer_state, load_train_weights, read_state,
+                                     save_checkpoint)
 from magnified.policy.base import configure_threads, pick_device
 from magnified.policy.loading import load_checkpoint
 from magnified.config import Config, rlft_config, to_dict
@@ -25,6 +26,7 @@ from magnified.io.weights import pack_weights
 from magnified.io.rollout import RolloutLimits
 from magnified.transport.endpoints import LearnerEndpoint
 from magnified.transport.session import open_session
+from learner.averaging import WeightAverage
 from learner.serial import SerialEndpoint
 from learner.distributed import SINGLE, DataParallel, resuming
 from sim.scenes.womd import SceneDataset
@@ -104,6 +106,10 @@ class RLFTWorker:
         else:
             reset_value_head(policy)
             step, self.version = 0, 0
+        # rl.ema_decay: model.safetensors holds the weight average, train_weights.safetensors the raw weights
+        self.average = WeightAverage(policy, self.cfg.rl.ema_decay) if self.cfg.rl.ema_decay > 0 else None
+        if resume_from is not None and self.average is not None and not load_train_weights(resume_from, policy):
+            log.warning("%s has no raw weights: training goes on from its weight average", resume_from)
         reference = load_checkpoint(self.init, device=policy.device).policy
         self.learner = RLFTLearner(policy, frozen_copy(reference), self.cfg, step=step, tokenizer=self.tokenizer)
         if resume_from is not None and (Path(resume_from) / "optimizer.safetensors").exists():
@@ -130,7 +136,9 @@ class RLFTWorker:
         path = checkpoint_dir(self.out, self.step)
         state = {"step": self.step, "policy_version": self.version, "init": str(self.init), "stage": "rlft",
                  "rollouts_seen": self.rollouts_seen}
-        save_checkpoint(path, self.learner.policy, self.tokenizer, self.cfg, state, optimizer=self.learner.optimizer)
+        raw = self.learner.policy
+        save_checkpoint(path, raw if self.average is None else self.average.model, self.tokenizer, self.cfg, state,
+                        optimizer=self.learner.optimizer, train_weights=None if self.average is None else raw)
         log.info("checkpoint %s", path)
         return path
 
@@ -160,6 +168,8 @@ class RLFTWorker:
             lags = [self.version - r.policy_version for r in rollouts]
             trained = shuffle_rewards(rollouts, self.shuffle_rng) if self.cfg.reward.shuffle else rollouts
             stats = self.dp.update(self.learner, rollouts_to_batch(trained, self.tokenizer.pad_id))
+            if self.average is not None:
+                self.average.update(self.learner.policy, self.step)
             synced = self.step % self.cfg.rl.sync_every == 0
             if synced:
                 self.version += 1

@@ -1,7 +1,6 @@
 """The SFT stage: teacher-forced training on logged driving, open-loop eval, checkpoints and resume."""
 from __future__ import annotations
 
-import copy
 import dataclasses
 import json
 import math
@@ -28,6 +27,7 @@ from magnified.policy.planner import ModelPlanner
 from magnified.inputs.codec import upsample
 from sim.eval.baselines import ConstantVelocityPlanner
 from sim.scenes.womd import SceneDataset
+from learner.averaging import WeightAverage
 from learner.distributed import SINGLE, DataParallel, TeacherForced, resuming
 
 
@@ -180,30 +180,6 @@ def evaluate_open_loop(policy: Policy, tokenizer: Any, cfg: Config, scenes: list
 
 
 # ----------------------------------------------------------------------------- training
-
-
-class WeightAverage:
-    """An exponential moving average of the trained weights: the model SFT evaluates and saves.
-
-    With a high, slowly decaying learning rate the raw iterate is noisy; its average writes
-    well-formed plans far more reliably. The decay ramps up as (1 + step) / (10 + step) so the
-    first steps are not dominated by the initialisation.
-    """
-
-    def __init__(self, model: torch.nn.Module, decay: float):
-        self.decay = decay
-        self.model = copy.deepcopy(model)
-        for p in self.model.parameters():
-            p.requires_grad_(False)
-
-    @torch.no_grad()
-    def update(self, model: torch.nn.Module, step: int) -> None:
-        d = min(self.decay, (1 + step) / (10 + step))
-        for avg, new in zip(self.model.state_dict().values(), model.state_dict().values()):
-            if avg.dtype.is_floating_point:
-                avg.lerp_(new, 1.0 - d)
-            else:
-                avg.copy_(new)
 
 
 def ema_decay(cfg: Config) -> float:

@@ -190,6 +190,8 @@ class RLConfig(Section):
     max_policy_lag: int = _f(4, "drop rollouts more than this many versions old", ge=0)
     sync_every: int = _f(1, "publish weights every N steps", ge=1)
     ckpt_every: int = _f(40, "steps between checkpoints", ge=1)
+    ema_decay: float = _f(0.0, "exponential moving average of the policy's weights, the model checkpoints save and "
+                               "evaluation scores; the actors sample from the raw weights; 0 = off", ge=0, lt=1)
     queue_size: int = _f(256, "bounded intake queue [rollouts]", ge=1)
     min_actors: int = _f(1, "live actors the learner waits for before its first step", ge=0)
     seed: int = _f(0, "learner seed", ge=0)

@@ -111,3 +111,25 @@ def test_serial_rlft_with_median_plans_archives_them_beside_the_samples(tiny, tm
     assert all(len(r.alt_positions) > 0 for r in median) and len({r.group_id for r in median}) == 4
     proc = run("-m", "magnified.rl.trend", str(tmp_path / "m"), "--median", "--bins", "2")
     assert "4 groups of plans" in proc.stdout
+
+
+def test_serial_rlft_saves_the_weight_average_and_resumes_from_the_raw_weights(tiny, tmp_path):
+    """rl.ema_decay: model.safetensors is the average, train_weights.safetensors the raw weights, and a resumed
+    run trains on from the raw ones, ending where the uninterrupted run ends."""
+    root, init = tiny
+    ema = ("--set", "rl.ema_decay=0.9")
+    serial(root, init, tmp_path / "full", 4, *ema)
+    serial(root, init, tmp_path / "split", 2, *ema)
+    serial(root, init, tmp_path / "split", 4, "--resume", *ema)
+    files = {}
+    for name in ("full", "split"):
+        ck = latest_checkpoint(tmp_path / name)
+        files[name] = (load_file(str(ck / "model.safetensors")), load_file(str(ck / "train_weights.safetensors")))
+    average, raw = files["full"]
+    assert any(not np.allclose(average[k], raw[k]) for k in raw if raw[k].dtype.kind == "f"), "the average is not raw"
+    for mine, theirs in zip(files["split"], files["full"]):
+        for k in theirs:
+            np.testing.assert_allclose(mine[k], theirs[k], rtol=1e-5, atol=1e-6, err_msg=k)
+    full = [r.output_ids.tolist() for r in iter_archive(tmp_path / "full" / "rollouts")]
+    split = [r.output_ids.tolist() for r in iter_archive(tmp_path / "split" / "rollouts")]
+    assert split == full, "the actors sampled the raw weights after the resume too"
