@@ -241,6 +241,8 @@ class ActorConfig(Section):
                                 "(a group baseline per re-plan point; sim.branching)")
     median_plans: bool = _f(False, "open loop: also decode each scene's median plan, the one evaluation scores, and "
                                    "train it through its counterfactual alternatives only (needs rl.counterfactual > 0)")
+    median_imitation: bool = _f(True, "actor.median_plans: the median plans' alternatives are priced by "
+                                      "reward.imitation too; false: by the overlap, off-road and near-miss terms only")
 
 
 @dataclass(frozen=True)

@@ -92,6 +92,11 @@ def to_rollout(scene: Scene, plan: PlanResult, scored: ScoredPlan, *, run: str, 
     )
 
 
+def without_imitation(reward: Reward) -> Reward:
+    """The same reward with its imitation term off (actor.median_imitation = false prices median plans by it)."""
+    return Reward(reward.cfg, {name: w / reward.cfg.scale for name, w in reward.weights.items() if name != "imitation"})
+
+
 def collect_rollouts(planner, reward: Reward, scenes: list[Scene], *, samples_per_scene: int, run: str,
                      actor_id: str, policy_version: int, seed: int, generator=None,
                      batch_index: int = 0, median_plans: bool = False) -> list[RolloutData]:
@@ -117,11 +122,12 @@ def collect_rollouts(planner, reward: Reward, scenes: list[Scene], *, samples_pe
         rows = [row for j, p in enumerate(medians)
                 for row in rows[j * samples_per_scene:(j + 1) * samples_per_scene] + [(j, p, "median")]]
     table = integer_tokens(planner.tokenizer) if cfg.rl.counterfactual > 0 else None
+    pricing = {"": reward, "median": reward if cfg.actor.median_imitation else without_imitation(reward)}
     out = []
     for j, p, decoding in rows:
         s = scenes[j]
         scored = score_plan(s, p, cfg, reward)
-        alts = None if table is None else alternatives(s, p, reward, table, cfg.rl.counterfactual_radius,
+        alts = None if table is None else alternatives(s, p, pricing[decoding], table, cfg.rl.counterfactual_radius,
                                                        cfg.trajectory.sim_hz)
         out.append(dataclasses.replace(
             to_rollout(s, p, scored, run=run, actor_id=actor_id, policy_version=policy_version, seed=seed,

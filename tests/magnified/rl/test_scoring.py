@@ -81,3 +81,22 @@ def test_median_plans_follow_the_samples_with_their_alternatives_and_train_outsi
     with pytest.raises(ConfigError, match="rl.counterfactual"):
         collect_rollouts(ModelPlanner(planner.policy, tok, plain), Reward(plain.reward), scenes, median_plans=True,
                          **kw)
+
+
+def test_median_plans_can_leave_the_imitation_term_out_of_their_alternatives():
+    """actor.median_imitation = false: a slow median plan's alternatives are priced as without reward.imitation
+    (the road's edges only), while the samples' keep the term and every plan's own reward keeps it."""
+    slow = np.stack([np.arange(1, 17) * 6.0 / 2, np.zeros(16)], axis=1)  # the log drives on at 10 m/s
+    kw = dict(samples_per_scene=1, run="r", actor_id="a", policy_version=0, seed=0, median_plans=True)
+    priced = {}
+    for name, flags in (("on", ["reward.imitation=0.2"]), ("off", ["reward.imitation=0.2", "actor.median_imitation=false"]),
+                        ("no term", [])):
+        cfg = load_config(None, ["rl.counterfactual=3", *flags])
+        tok = build_tokenizer(cfg.tokenizer)
+        planner = ModelPlanner(TwoMindedPolicy(tok, encode_plan(slow), encode_plan(slow)), tok, cfg)
+        priced[name] = collect_rollouts(planner, Reward(cfg.reward), [straight_road_scene(ego_speed=10.0)], **kw)
+    (sample, median), (sample_off, median_off), (_, median_none) = priced["on"], priced["off"], priced["no term"]
+    assert not np.array_equal(median.alt_reward_deltas, median_none.alt_reward_deltas), "the term prices the log"
+    np.testing.assert_array_equal(median_off.alt_reward_deltas, median_none.alt_reward_deltas)
+    np.testing.assert_array_equal(sample_off.alt_reward_deltas, sample.alt_reward_deltas)
+    assert median_off.reward_terms["imitation"] == median.reward_terms["imitation"] < 0
