@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sim.eval.kinds import kind_rows, kinds_markdown
 from sim.eval.paired import (MEAN_METHOD, MIN_RESAMPLES, RATE_METHOD, MeanComparison, RateComparison, paired_mean,
                              paired_rate)
 from magnified.errors import MagnifiedError, add_debug_flag, run_command
@@ -251,14 +252,14 @@ def to_markdown(comparison: Comparison) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_outputs(comparison: Comparison, out: Path) -> None:
-    """out/compare.json (atomically) and out/compare.md."""
+def write_outputs(comparison: Comparison, out: Path, extra_markdown: str = "") -> None:
+    """out/compare.json (atomically) and out/compare.md (with `extra_markdown` after the verdict)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / "compare.json.tmp"
     tmp.write_text(json.dumps(comparison.to_json(), indent=2) + "\n")
     tmp.replace(out / "compare.json")
-    (out / "compare.md").write_text(to_markdown(comparison))
+    (out / "compare.md").write_text(to_markdown(comparison) + extra_markdown)
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -270,6 +271,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap's numpy Generator (default: 0)")
     p.add_argument("--resamples", type=int, default=MIN_RESAMPLES,
                    help=f"bootstrap resamples per continuous metric, at least {MIN_RESAMPLES} (default: {MIN_RESAMPLES})")
+    p.add_argument("--by-kind", action="store_true",
+                   help="also tabulate the open-loop rates' fixed and broken scenes and the route progress by "
+                        "scenario kind (synthetic scenes: syn-<kind>-s<seed>-<index>)")
     add_debug_flag(p)
     return p.parse_args(argv)
 
@@ -278,15 +282,18 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     out = args.out if args.out is not None else args.other
     try:
-        comparison = compare_dirs(args.base, args.other, seed=args.seed, resamples=args.resamples)
-        write_outputs(comparison, out)
+        b_lines, o_lines, paired_by = paired_lines(args.base, args.other)
+        comparison = compare_lines(str(args.base), str(args.other), b_lines, o_lines, paired_by, args.seed,
+                                   args.resamples)
+        extra = "\n" + kinds_markdown(kind_rows(b_lines, o_lines)) if args.by_kind else ""
+        write_outputs(comparison, out, extra)
     except (CompareError, OSError) as e:
         if args.debug:
             raise
         what = e if isinstance(e, CompareError) else f"cannot write ({e.strerror}), {e.filename or out}"
         print(f"error: {what}", file=sys.stderr)
         return 2
-    print(to_markdown(comparison), end="")
+    print(to_markdown(comparison) + extra, end="")
     print(f"wrote {out / 'compare.json'} and {out / 'compare.md'}")
     return 0
 
