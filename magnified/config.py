@@ -255,6 +255,8 @@ class EvalConfig(Section):
     workers: int = _f(1, "simulation worker processes", ge=1)
     seed: int = _f(0, "evaluation seed", ge=0)
     samples: int = _f(0, "also score this many plans per scene sampled at rl.temperature, open loop (0 = none)", ge=0)
+    progress_scale: float = _f(1.0, "a control: move each plan's waypoints back along its own path to this share of "
+                                    "their arc length, the same plan driven less far (1 = off)", gt=0, le=1)
     greedy: bool = _f(True, "decode greedily (false: sample at rl.temperature)")
     median: bool = _f(True, "greedy decoding picks each number at the weighted median of its values, not at its mode (built-in backend, with the grammar)")
 

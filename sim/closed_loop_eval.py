@@ -53,6 +53,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--samples", type=int, default=None, metavar="K",
                    help="also score K plans per scene sampled at rl.temperature, open loop, and write their per-scene "
                         "means (eval.samples; checkpoint policies only)")
+    p.add_argument("--progress-scale", type=float, default=None, metavar="F",
+                   help="a control: move each plan's waypoints back along its path to F of their arc length, the same "
+                        "plan driven less far (eval.progress_scale; 1 = off; not with --samples)")
     add_config_args(p)
     add_debug_flag(p)
     return p.parse_args(argv)
@@ -62,7 +65,8 @@ def resolve_config(args: argparse.Namespace) -> Config:
     """The config with the command-line flags folded into its eval section (so metrics.json records them)."""
     cfg = config_from_args(args)
     flags = {"replan_every": args.replan_every, "agents": args.agents, "dynamics": args.dynamics,
-             "num_scenes": args.num_scenes, "workers": args.workers, "seed": args.seed, "samples": args.samples}
+             "num_scenes": args.num_scenes, "workers": args.workers, "seed": args.seed, "samples": args.samples,
+             "progress_scale": args.progress_scale}
     return dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, **{k: v for k, v in flags.items() if v is not None}))
 
 
@@ -118,6 +122,8 @@ def run(policy: str, scenes_spec: str | list[str], cfg: Config, video: int = 0,
         n = cfg.eval.num_scenes if cfg.eval.num_scenes > 0 else cfg.data.num_eval_scenes
         env_id = scenes_spec[len(LIVE_HIGHWAY):] or cfg.data.highway_env
         return evaluate_highway(env_id, n, make_planner(policy, cfg), EvalSettings.from_config(cfg))
+    if cfg.eval.samples > 0 and cfg.eval.progress_scale != 1.0:
+        raise NotImplementedError("--progress-scale re-times the evaluated plans, not the sampled ones: drop --samples")
     dataset = SceneDataset(scenes_spec, skip_bad=cfg.data.skip_bad_records)
     n = len(dataset) if cfg.eval.num_scenes <= 0 else min(cfg.eval.num_scenes, len(dataset))
     if n == 0:

@@ -1,6 +1,7 @@
 """Evaluation policies: the log (expert replay), constant velocity, and checkpoints via magnified.policy.planner."""
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -62,6 +63,29 @@ class ConstantVelocityPlanner:
         return out
 
 
+def along_path(xy: np.ndarray, share: float) -> np.ndarray:
+    """(N, 2) waypoints of a path from the origin, each moved to `share` of its arc length along the same path."""
+    pts = np.vstack([np.zeros((1, 2)), np.asarray(xy, np.float64)])  # (N + 1, 2)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])  # (N + 1,) non-decreasing
+    target = share * s[1:]
+    return np.stack([np.interp(target, s, pts[:, 0]), np.interp(target, s, pts[:, 1])], axis=1)
+
+
+class ProgressScaled:
+    """A control (eval.progress_scale): another planner's plans, each waypoint moved back along the plan's own path
+    to a share of its arc length. It tells what driving less far alone does to the rates: a policy that lowers
+    them no more than this at the same route progress has learned to slow down, not to avoid."""
+
+    def __init__(self, planner, share: float):
+        if not 0.0 < share <= 1.0:
+            raise ValueError(f"eval.progress_scale must be in (0, 1], not {share}")
+        self.planner, self.share = planner, share
+        self.uses_log = getattr(planner, "uses_log", False)
+
+    def plan(self, scenes: list[Scene], **kw) -> list[PlanResult]:
+        return [dataclasses.replace(p, xy=along_path(p.xy, self.share)) for p in self.planner.plan(scenes, **kw)]
+
+
 def _registry(**entries: type) -> dict[str, type]:
     return dict(entries)
 
@@ -70,14 +94,17 @@ POLICIES: dict[str, type] = _registry(log=LogPlanner, constant_velocity=Constant
 
 
 def make_planner(spec: str, cfg: Config):
-    """A planner for `spec`: a POLICIES name, or a checkpoint directory (loaded by magnified.policy.planner)."""
+    """A planner for `spec`: a POLICIES name, or a checkpoint directory (loaded by magnified.policy.planner);
+    wrapped in ProgressScaled when eval.progress_scale < 1."""
     if spec in POLICIES:
-        return POLICIES[spec](cfg)
-    path = Path(spec)
-    if not path.exists():
-        raise FileNotFoundError(
-            f"policy {spec!r} is neither one of {', '.join(POLICIES)} nor an existing checkpoint directory")
-    return load_planner(str(path), cfg)
+        planner = POLICIES[spec](cfg)
+    else:
+        path = Path(spec)
+        if not path.exists():
+            raise FileNotFoundError(
+                f"policy {spec!r} is neither one of {', '.join(POLICIES)} nor an existing checkpoint directory")
+        planner = load_planner(str(path), cfg)
+    return planner if cfg.eval.progress_scale == 1.0 else ProgressScaled(planner, cfg.eval.progress_scale)
 
 
 def policy_name(spec: str) -> str:
