@@ -104,10 +104,11 @@ def divergence_plot(rows: dict[str, dict], path: Path) -> None:
 
 
 DEMO_LABELS = {"constant_velocity": "constant velocity", "sft": "SFT", "rlft": "RLFT",
-               "control": "RLFT, shuffled reward (control)"}
-# (what, base, other): each judged paired on the same scenes; the control is the fairer null (docs/design.md, Claims)
+               "control": "RLFT, shuffled reward (control)", "sft_slowed": "SFT driven as far as RLFT (control)"}
+# (what, base, other): each judged paired on the same scenes; the controls are the fairer nulls (docs/design.md,
+# Claims): the shuffled reward, and SFT's own plans driven as far as RLFT's (eval.progress_scale)
 DEMO_CLAIMS = (("RLFT vs SFT", "sft", "rlft"), ("RLFT vs the shuffled-reward control", "control", "rlft"),
-               ("the control vs SFT", "sft", "control"))
+               ("the control vs SFT", "sft", "control"), ("RLFT vs SFT driven as far", "sft_slowed", "rlft"))
 
 
 def demo_dirs(demo_dir: Path, loop: str) -> dict[str, Path]:

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The whole method on the embedded default, in one command:
 # scenes -> SFT -> RLFT (learner + 2 actors over Zenoh) -> the shuffled-reward control -> open/closed-loop eval
+# (and SFT's plans driven as far as RLFT's, a control)
 # -> paired comparisons -> runs/demo/report.md
 # Extra arguments are passed to every python command as config overrides, e.g. --set rl.steps=50
 # (reward.* settings go to the learners only: actors score with the reward their learner sends).
@@ -73,6 +74,14 @@ for policy in constant_velocity sft rlft control; do
   OMP_NUM_THREADS=1 python -m sim.closed_loop_eval --policy "$spec" --scenes 'data/synthetic/eval/*' \
     --out "$DEMO/eval/closed/$policy" --num-scenes "$CLOSED_SCENES" --video 1 --workers "$workers" "$@" | tail -n 2
 done
+
+# the third control: SFT's plans driven as far as RLFT's (driving less far alone lowers both rates)
+share=$(python -c 'import sys; from sim.eval.baselines import matching_share; print(matching_share(*sys.argv[1:]))' \
+  "$DEMO/eval/open/sft" "$DEMO/eval/open/rlft")
+echo "-- sft_slowed: SFT with --progress-scale $share (RLFT's route progress), open loop"
+OMP_NUM_THREADS=1 python -m sim.closed_loop_eval --policy "$SFT_CKPT" --scenes 'data/synthetic/eval/*' \
+  --out "$DEMO/eval/open/sft_slowed" --replan-every 80 --num-scenes "$OPEN_SCENES" --progress-scale "$share" \
+  --workers 2 "$@" | tail -n 2
 
 say "6/6 report: paired comparisons (python -m sim.compare) -> $DEMO/report.md"
 python -m experiments.report "$DEMO" --elapsed-s $(( $(date +%s) - start ))

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
@@ -84,6 +85,21 @@ class ProgressScaled:
 
     def plan(self, scenes: list[Scene], **kw) -> list[PlanResult]:
         return [dataclasses.replace(p, xy=along_path(p.xy, self.share)) for p in self.planner.plan(scenes, **kw)]
+
+
+def matching_share(base_eval: str | Path, other_eval: str | Path) -> float:
+    """The eval.progress_scale that drives BASE's plans about as far as OTHER's: the ratio of their open-loop route
+    progress (each eval directory's metrics.json), at most 1."""
+    progress = []
+    for d in (base_eval, other_eval):
+        path = Path(d) / "metrics.json"
+        try:
+            progress.append(float(json.loads(path.read_text())["open_loop"]["route_progress"]))
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise ValueError(f"no open-loop route progress in {path} ({e})") from None
+    if not progress[0] > 0:
+        raise ValueError(f"{base_eval}: route progress {progress[0]} leaves nothing to scale")
+    return min(1.0, round(progress[1] / progress[0], 4))
 
 
 def _registry(**entries: type) -> dict[str, type]:

@@ -48,10 +48,10 @@ def test_demo_report_judges_rlft_against_sft_and_the_control(tmp_path):
     control[:6], control[200:204] = 0, 1
     ade = np.linspace(2.0, 3.0, n)
     policies = {"constant_velocity": (np.ones(n), np.ones(n), 4 * ade), "sft": (base, base, ade),
-                "rlft": (rlft, rlft, ade * 1.01), "control": (control, control, ade)}
+                "rlft": (rlft, rlft, ade * 1.01), "control": (control, control, ade), "sft_slowed": (rlft, base, ade)}
     for name, (ov, off, a) in policies.items():
         _eval(tmp_path / "eval" / "open" / name, ov, off, a, 80)
-        if name != "control":
+        if name not in ("control", "sft_slowed"):
             _eval(tmp_path / "eval" / "closed" / name, ov, off, a, 10)
     write_archive(tmp_path / "rlft", [costed_rollout(v, g, overlap=(v < 5) == (g % 2 == 0)) for v in range(10)
                                       for g in range(20)])  # overlap 0.5 throughout: RLFT's samples do not improve
@@ -69,6 +69,9 @@ def test_demo_report_judges_rlft_against_sft_and_the_control(tmp_path):
     sham = next(x for x in text.splitlines() if x.startswith("- the control vs SFT, open loop"))
     assert "**not shown**" in sham and "does not fall with p < 0.05" in sham
     assert any(x.startswith("- RLFT vs SFT, closed loop") for x in text.splitlines())
+    slowed = next(x for x in text.splitlines() if x.startswith("- RLFT vs SFT driven as far, open loop"))
+    assert "**not shown**" in slowed, "SFT driven less far fails the same scenes' overlap: RLFT adds nothing there"
+    assert not any(x.startswith("- RLFT vs SFT driven as far, closed loop") for x in text.splitlines())
     trend = next(x for x in text.splitlines() if x.startswith("- RLFT, 200 groups of plans, versions 0..9"))
     assert "overlap rate 0.500 → 0.500 (+0.000" in trend and (tmp_path / "rlft" / "trend.json").exists()
     assert run_trend(tmp_path / "rlft")["units"] == 200 and "- the shuffled-reward control," not in text, \

@@ -8,7 +8,7 @@ import pytest
 
 from magnified.config import load_config
 from sim import closed_loop_eval
-from sim.eval.baselines import ConstantVelocityPlanner, ProgressScaled, along_path, make_planner
+from sim.eval.baselines import ConstantVelocityPlanner, ProgressScaled, along_path, make_planner, matching_share
 from sim.scenes.womd import write_scenes
 from tests.fixtures import lead_braking_scene
 
@@ -47,3 +47,13 @@ def test_the_cli_drives_the_same_plans_less_far(tmp_path):
     with pytest.raises(NotImplementedError, match="--samples"):
         closed_loop_eval.run("constant_velocity", str(scenes), load_config(None, ["eval.progress_scale=0.5",
                                                                                   "eval.samples=2"]), progress=False)
+
+
+def test_matching_share_is_the_route_progress_ratio_at_most_one(tmp_path):
+    for name, progress in (("sft", 0.97), ("rlft", 0.9409), ("fast", 1.1)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "metrics.json").write_text(json.dumps({"open_loop": {"route_progress": progress}}))
+    assert matching_share(tmp_path / "sft", tmp_path / "rlft") == pytest.approx(0.97)
+    assert matching_share(tmp_path / "sft", tmp_path / "fast") == 1.0
+    with pytest.raises(ValueError, match="metrics.json"):
+        matching_share(tmp_path / "sft", tmp_path / "missing")
