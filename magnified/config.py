@@ -165,14 +165,11 @@ class RLConfig(Section):
     freeze: str = _f("none", "train only the decoder and the value head: none | vision (the ViT is fixed) | encoder "
                              "(the ViT, the prompt encoder and the token table); the reference shares that pass",
                      choices=("none", "vision", "encoder"))
-    pg_tokens: str = _f("all", "tokens the policy gradient acts on: all | integers (not the tokens that start a "
-                               "number's fraction, \".13\": their many near-equal choices hardly move a waypoint and add "
-                               "noise); the KL covers every token", choices=("all", "integers"))
-    counterfactual: float = _f(0.0, "weight of the expected policy gradient over each waypoint's integer tokens: "
-                                    "the actors score every integer value within counterfactual_radius of the "
-                                    "sampled one (the rest of the plan kept), and the learner adds sum_v pi(v) "
-                                    "(dr_v - mean) at those tokens to the sampled gradient (magnified.rl.alternatives); "
-                                    "0 = off (actors send no alternatives)", ge=0)
+    pg_tokens: str = _f("all", "tokens the policy gradient acts on: all | integers (not those that start a number's "
+                               "fraction, \".13\"); the KL covers every token", choices=("all", "integers"))
+    counterfactual: float = _f(0.0, "weight of the expected gradient over each waypoint's integer values within "
+                                    "counterfactual_radius of the sampled one, priced by the actors (magnified.rl."
+                                    "alternatives); 0 = off", ge=0)
     counterfactual_radius: float = _f(4.0, "rl.counterfactual: the alternatives' distance from the sampled value [m]",
                                       gt=0)
     scene_selection: str = _f("uniform", "scenes the actors sample: uniform | informative (mostly scenes whose "
@@ -190,8 +187,7 @@ class RLConfig(Section):
     max_policy_lag: int = _f(4, "drop rollouts more than this many versions old", ge=0)
     sync_every: int = _f(1, "publish weights every N steps", ge=1)
     ckpt_every: int = _f(40, "steps between checkpoints", ge=1)
-    ema_decay: float = _f(0.0, "exponential moving average of the policy's weights, the model checkpoints save and "
-                               "evaluation scores; the actors sample from the raw weights; 0 = off", ge=0, lt=1)
+    ema_decay: float = _f(0.0, "moving average of the weights checkpoints save (actors sample the raw ones); 0 = off", ge=0, lt=1)
     queue_size: int = _f(256, "bounded intake queue [rollouts]", ge=1)
     min_actors: int = _f(1, "live actors the learner waits for before its first step", ge=0)
     seed: int = _f(0, "learner seed", ge=0)
@@ -241,8 +237,7 @@ class ActorConfig(Section):
                                 "(a group baseline per re-plan point; sim.branching)")
     median_plans: bool = _f(False, "open loop: also decode each scene's median plan, the one evaluation scores, and "
                                    "train it through its counterfactual alternatives only (needs rl.counterfactual > 0)")
-    median_imitation: bool = _f(True, "actor.median_plans: the median plans' alternatives are priced by "
-                                      "reward.imitation too; false: by the overlap, off-road and near-miss terms only")
+    median_imitation: bool = _f(True, "median plans' alternatives priced by reward.imitation too; false: safety terms only")
 
 
 @dataclass(frozen=True)
@@ -255,8 +250,7 @@ class EvalConfig(Section):
     workers: int = _f(1, "simulation worker processes", ge=1)
     seed: int = _f(0, "evaluation seed", ge=0)
     samples: int = _f(0, "also score this many plans per scene sampled at rl.temperature, open loop (0 = none)", ge=0)
-    progress_scale: float = _f(1.0, "a control: move each plan's waypoints back along its own path to this share of "
-                                    "their arc length, the same plan driven less far (1 = off)", gt=0, le=1)
+    progress_scale: float = _f(1.0, "a control: each plan driven this share of its path's arc length (1 = off)", gt=0, le=1)
     greedy: bool = _f(True, "decode greedily (false: sample at rl.temperature)")
     median: bool = _f(True, "greedy decoding picks each number at the weighted median of its values, not at its mode (built-in backend, with the grammar)")
 

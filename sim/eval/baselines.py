@@ -81,7 +81,7 @@ class ProgressScaled:
         if not 0.0 < share <= 1.0:
             raise ValueError(f"eval.progress_scale must be in (0, 1], not {share}")
         self.planner, self.share = planner, share
-        self.uses_log = getattr(planner, "uses_log", False)
+        self.uses_log = planner.uses_log
 
     def plan(self, scenes: list[Scene], **kw) -> list[PlanResult]:
         return [dataclasses.replace(p, xy=along_path(p.xy, self.share)) for p in self.planner.plan(scenes, **kw)]
