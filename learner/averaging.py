@@ -11,9 +11,9 @@ class WeightAverage:
     """An exponential moving average of the trained weights.
 
     SFT: with a high, slowly decaying learning rate the raw iterate is noisy; its average writes well-formed plans
-    far more reliably. RLFT: the raw iterate carries each batch's gradient noise, which the KL only holds around
-    its mean; the average keeps the drift the rewards cause and damps the rest. The decay ramps up as
-    (1 + step) / (10 + step) so the first steps are not dominated by the initialisation.
+    far more reliably. RLFT: the raw iterate carries each batch's gradient noise; the average is what checkpoints
+    save, while the actors sample from the raw weights (docs/notebook.md, "Weight averaging", for what it did).
+    The decay ramps up as (1 + step) / (10 + step) so the first steps are not dominated by the initialisation.
     """
 
     def __init__(self, model: torch.nn.Module, decay: float):
