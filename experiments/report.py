@@ -155,10 +155,11 @@ def demo_report(demo_dir: Path, elapsed_s: float | None) -> Path:
         out += ["## Planning, closed loop", "", table(closed, "closed_loop"), ""]
     claims = claim_section(demo_dir)
     if claims:
-        out += ["## RLFT against SFT and against the control", "",
+        out += ["## RLFT against SFT and against the controls", "",
                 f"The claim holds when overlap and off-road rates both fall with McNemar p < {VERDICT_MAX_P} (open "
                 f"loop, median plan) and ADE@8s's interval ends at or below {100 * VERDICT_MAX_ADE_RELATIVE:+.0f} %; "
-                "otherwise it is not shown.", ""] + claims + [""]
+                "otherwise it is not shown. The controls: the same RLFT with shuffled rewards, and SFT's plans driven "
+                "as far as RLFT's (driving less far alone lowers both rates).", ""] + claims + [""]
     trends = [trend_line(label, t) for label, run in (("RLFT", "rlft"), ("the shuffled-reward control", "control"))
               if (t := run_trend(demo_dir / run)) is not None]
     if trends:
