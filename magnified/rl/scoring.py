@@ -94,7 +94,7 @@ def to_rollout(scene: Scene, plan: PlanResult, scored: ScoredPlan, *, run: str, 
 
 def without_imitation(reward: Reward) -> Reward:
     """The same reward with its imitation term off (actor.median_imitation = false prices median plans by it)."""
-    return Reward(reward.cfg, {name: w / reward.cfg.scale for name, w in reward.weights.items() if name != "imitation"})
+    return Reward(dataclasses.replace(reward.cfg, imitation=0.0))
 
 
 def collect_rollouts(planner, reward: Reward, scenes: list[Scene], *, samples_per_scene: int, run: str,
