@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.eval.kinds import kind_rows, kinds_markdown
+from sim.eval import kinds
 from sim.eval.paired import (MEAN_METHOD, MIN_RESAMPLES, RATE_METHOD, MeanComparison, RateComparison, paired_mean,
                              paired_rate)
 from magnified.errors import MagnifiedError, add_debug_flag, run_command
@@ -252,6 +252,13 @@ def to_markdown(comparison: Comparison) -> str:
     return "\n".join(lines) + "\n"
 
 
+def by_kind_markdown(b_lines: list[dict], o_lines: list[dict]) -> str:
+    """The by-kind table (sim.eval.kinds) of paired lines, from their open-loop records."""
+    columns = {key: (_column(b_lines, kinds.SECTION, key), _column(o_lines, kinds.SECTION, key))
+               for key in kinds.KIND_RATES + (kinds.PROGRESS,)}
+    return kinds.kinds_markdown(kinds.kind_rows([x["scenario_id"] for x in b_lines], columns))
+
+
 def write_outputs(comparison: Comparison, out: Path, extra_markdown: str = "") -> None:
     """out/compare.json (atomically) and out/compare.md (with `extra_markdown` after the verdict)."""
     out = Path(out)
@@ -285,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
         b_lines, o_lines, paired_by = paired_lines(args.base, args.other)
         comparison = compare_lines(str(args.base), str(args.other), b_lines, o_lines, paired_by, args.seed,
                                    args.resamples)
-        extra = "\n" + kinds_markdown(kind_rows(b_lines, o_lines)) if args.by_kind else ""
+        extra = "\n" + by_kind_markdown(b_lines, o_lines) if args.by_kind else ""
         write_outputs(comparison, out, extra)
     except (CompareError, OSError) as e:
         if args.debug:

@@ -7,10 +7,13 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+import numpy as np
+
 SYNTHETIC_ID = re.compile(r"^syn-(?P<kind>.+)-s\d+-\d+$")
 OTHER_KIND = "(not synthetic)"
 KIND_RATES = ("overlap_rate", "offroad_rate")
-SECTION = "open_loop"
+PROGRESS = "route_progress"
+SECTION = "open_loop"  # the records the columns come from
 
 
 def scenario_kind(scenario_id: str) -> str:
@@ -28,35 +31,25 @@ class KindRow:
     progress: tuple[float, float] | None
 
 
-def _fails(line: dict, key: str) -> bool | None:
-    rec = line.get(SECTION) or {}
-    if rec.get(key) is None or rec.get(key + "_valid", True) is False:
-        return None
-    return float(rec[key]) > 0
-
-
-def _progress(line: dict) -> float | None:
-    rec = line.get(SECTION) or {}
-    ok = rec.get("route_progress") is not None and rec.get("route_progress_valid", True) is not False
-    return float(rec["route_progress"]) if ok else None
-
-
-def kind_rows(b_lines: list[dict], o_lines: list[dict]) -> list[KindRow]:
-    """Paired lines (b_lines[i] and o_lines[i] one scene) grouped by kind, the kinds with most scenes first."""
+def kind_rows(scenario_ids: list[str], columns: dict[str, tuple[tuple, tuple]]) -> list[KindRow]:
+    """Paired scenes grouped by kind, the kinds with most scenes first. columns: for each of KIND_RATES and
+    "route_progress", ((base values, base valid), (other values, other valid)), each (n,) in scene order (as
+    sim.compare reads the open-loop records)."""
     groups: dict[str, list[int]] = {}
-    for i, line in enumerate(b_lines):
-        groups.setdefault(scenario_kind(str(line["scenario_id"])), []).append(i)
+    for i, sid in enumerate(scenario_ids):
+        groups.setdefault(scenario_kind(str(sid)), []).append(i)
     rows = []
     for kind, idx in sorted(groups.items(), key=lambda kv: (-len(kv[1]), kv[0])):
+        i = np.asarray(idx)
         rates = {}
         for key in KIND_RATES:
-            pairs = [(b, o) for i in idx if (b := _fails(b_lines[i], key)) is not None
-                     and (o := _fails(o_lines[i], key)) is not None]
-            rates[key] = (sum(b for b, _ in pairs), sum(o for _, o in pairs), sum(b and not o for b, o in pairs),
-                          sum(o and not b for b, o in pairs))
-        both = [(b, o) for i in idx if (b := _progress(b_lines[i])) is not None
-                and (o := _progress(o_lines[i])) is not None]
-        progress = (sum(b for b, _ in both) / len(both), sum(o for _, o in both) / len(both)) if both else None
+            (bv, bok), (ov, ook) = columns[key]
+            ok = bok[i] & ook[i]
+            b, o = bv[i][ok] > 0, ov[i][ok] > 0
+            rates[key] = (int(b.sum()), int(o.sum()), int((b & ~o).sum()), int((o & ~b).sum()))
+        (bv, bok), (ov, ook) = columns[PROGRESS]
+        ok = bok[i] & ook[i]
+        progress = (float(bv[i][ok].mean()), float(ov[i][ok].mean())) if ok.any() else None
         rows.append(KindRow(kind, len(idx), rates, progress))
     return rows
 

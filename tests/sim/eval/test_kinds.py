@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 
 from sim import compare
-from sim.eval.kinds import OTHER_KIND, kind_rows, scenario_kind
+from sim.eval.kinds import OTHER_KIND, KIND_RATES, PROGRESS, SECTION, kind_rows, scenario_kind
 from tests.fixtures import metric_record, scene_line, write_eval
 
 
@@ -27,7 +27,8 @@ def test_fixed_and_broken_scenes_and_progress_are_counted_per_kind(tmp_path, cap
     other = _lines([("syn-straight-lead_brake-s1-0", 0, 0, 0.9), ("syn-straight-lead_brake-s1-1", 1, 0, 0.9),
                     ("syn-straight-lead_brake-s1-2", 1, 0, 0.9), ("syn-curve-follow-s1-3", 0, 0, 0.8),
                     ("womd-hash", 0, 1, 1.0)])
-    rows = {r.kind: r for r in kind_rows(base, other)}
+    columns = {k: (compare._column(base, SECTION, k), compare._column(other, SECTION, k)) for k in KIND_RATES + (PROGRESS,)}
+    rows = {r.kind: r for r in kind_rows([x["scenario_id"] for x in base], columns)}
     brake = rows["straight-lead_brake"]
     assert brake.n == 3 and brake.rates["overlap_rate"] == (2, 2, 1, 1) and brake.rates["offroad_rate"] == (0, 0, 0, 0)
     assert brake.progress == pytest.approx((1.0, 0.9))
