@@ -167,11 +167,11 @@ class RLConfig(Section):
                      choices=("none", "vision", "encoder"))
     pg_tokens: str = _f("all", "tokens the policy gradient acts on: all | integers (not those that start a number's "
                                "fraction, \".13\"); the KL covers every token", choices=("all", "integers"))
-    counterfactual: float = _f(0.0, "weight of the expected gradient over each waypoint's integer values within "
-                                    "counterfactual_radius of the sampled one, priced by the actors (magnified.rl."
-                                    "alternatives); 0 = off", ge=0)
-    counterfactual_radius: float = _f(4.0, "rl.counterfactual: the alternatives' distance from the sampled value [m]",
-                                      gt=0)
+    counterfactual: float = _f(0.0, "weight of the expected gradient over each waypoint's integer values near the "
+                                    "sampled one, priced by the actors (magnified.rl.alternatives); 0 = off", ge=0)
+    counterfactual_radius: float = _f(4.0, "rl.counterfactual: the alternatives' reach [m] from the sampled value", gt=0)
+    counterfactual_axes: str = _f("xy", "rl.counterfactual: the integer tokens priced: xy | y (lateral moves only, "
+                                        "at the plan's own speed)", choices=("xy", "y"))
     scene_selection: str = _f("uniform", "scenes the actors sample: uniform | informative (mostly scenes whose "
                                          "sampled plans differ in cost, screened as they are sampled; "
                                          "magnified.rl.selection)", choices=("uniform", "informative"))

@@ -93,13 +93,14 @@ def integer_positions(tokens: np.ndarray, ends: np.ndarray, table: IntegerTokens
 def alternatives_against(plan: PlanResult, num_waypoints: int, ego_size: tuple[float, float], agent_corners: np.ndarray,
                          agent_valid: np.ndarray, edges, reward: Reward, table: IntegerTokens, radius: float,
                          hz: float = 10.0, frame: Frame = Frame(), log_xy: np.ndarray | None = None,
-                         log_valid: np.ndarray | None = None) -> Alternatives:
+                         log_valid: np.ndarray | None = None, axes: str = "xy") -> Alternatives:
     """The counterfactual integer tokens of the plan's first `num_waypoints` waypoints, each alternative placed at
     its waypoint's own step against the other agents' boxes there: agent_corners (A, N, 4, 2) and agent_valid
     (A, N), N = num_waypoints, and the road edges (EdgeIndex or None), all in the coordinates where the plan's
     frame (its ego at t0, heading +x) is `frame`. The ego box takes the sampled plan's tangent heading. With the
     logged ego at those steps, log_xy (N, 2) and log_valid (N,) in the same coordinates, the imitation term is
-    priced too."""
+    priced too. axes = "y" prices only the y integer tokens: lateral moves in the plan's frame, at the plan's
+    own speed along x."""
     k = min(num_waypoints, plan.num_parsed)
     if k <= 0 or plan.tokens is None or plan.alignment is None or radius <= 0:
         return Alternatives.empty()
@@ -107,7 +108,7 @@ def alternatives_against(plan: PlanResult, num_waypoints: int, ego_size: tuple[f
     rows = []  # (waypoint, coordinate, position, token ids (C,), values (C,))
     for w in range(k):
         for d in range(2):
-            if where[w, d] >= 0:
+            if where[w, d] >= 0 and "xy"[d] in axes:
                 ids, values = table.candidates(int(plan.tokens[where[w, d]]), float(plan.xy[w, d]), radius)
                 rows.append((w, d, int(where[w, d]), ids, values))
     if not rows:
@@ -145,7 +146,7 @@ def sdc_size(scene: Scene) -> tuple[float, float]:
 
 
 def alternatives(scene: Scene, plan: PlanResult, reward: Reward, table: IntegerTokens, radius: float,
-                 sim_hz: float = 10.0) -> Alternatives:
+                 sim_hz: float = 10.0, axes: str = "xy") -> Alternatives:
     """Open loop: the counterfactual integer tokens of a plan in `scene` (its SDC's ego frame at t0), against
     the logged agents."""
     k = plan.num_parsed
@@ -155,13 +156,13 @@ def alternatives(scene: Scene, plan: PlanResult, reward: Reward, table: IntegerT
     log_xy, log_valid = logged_future(scene, max(k, 1) * s)
     return alternatives_against(plan, k, sdc_size(scene), corners[:, steps], valid[:, steps],
                                 road_edge_index(scene.roadgraph), reward, table, radius, sim_hz,
-                                log_xy=log_xy[steps], log_valid=log_valid[steps])
+                                log_xy=log_xy[steps], log_valid=log_valid[steps], axes=axes)
 
 
 def executed_alternatives(scene: Scene, plan: PlanResult, agent_corners: np.ndarray, agent_valid: np.ndarray,
                           start: int, num_waypoints: int, reward: Reward, table: IntegerTokens, radius: float,
                           sim_hz: float = 10.0, log_xy: np.ndarray | None = None,
-                          log_valid: np.ndarray | None = None) -> Alternatives:
+                          log_valid: np.ndarray | None = None, axes: str = "xy") -> Alternatives:
     """Closed loop: the counterfactual integer tokens of the `num_waypoints` waypoints a plan made at drive step
     `start` had executed, against the other agents as they were simulated: agent_corners (A, S, 4, 2) and
     agent_valid (A, S) at the drive's steps 1..S in the world frame of `scene`, the observation the plan was made
@@ -173,4 +174,4 @@ def executed_alternatives(scene: Scene, plan: PlanResult, agent_corners: np.ndar
     log = {} if log_xy is None else dict(log_xy=np.asarray(log_xy)[inside], log_valid=np.asarray(log_valid)[inside])
     return alternatives_against(plan, len(inside), sdc_size(scene), agent_corners[:, inside], agent_valid[:, inside],
                                 road_edge_index(scene.roadgraph), reward, table, radius, sim_hz, scene.ego_frame(),
-                                **log)
+                                axes=axes, **log)

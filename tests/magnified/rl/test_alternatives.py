@@ -82,6 +82,19 @@ def test_alternatives_price_moving_a_waypoint_into_a_car_or_off_the_road():
     assert len(none.positions) == len(alts.positions) and not none.reward_deltas.any()
 
 
+def test_lateral_alternatives_keep_only_the_y_tokens_and_their_prices():
+    scene = straight_road_scene(agents=(AgentSpec(x=20.0, y=3.7, length=4.5, width=2.0),)).in_ego_frame()
+    plan = text_plan(np.column_stack([5.0 * np.arange(1, 9), np.full(8, 0.25)]))
+    both = alternatives(scene, plan, Reward(), TABLE, 4.0)
+    lateral = alternatives(scene, plan, Reward(), TABLE, 4.0, axes="y")
+    where = integer_positions(plan.tokens, plan.alignment.waypoint_token, TABLE)
+    assert set(np.unique(lateral.positions)) == set(where[:, 1].tolist())
+    assert not set(lateral.positions.tolist()) & set(where[:, 0].tolist())
+    keep = np.isin(both.positions, where[:, 1])
+    for name in ("positions", "token_ids", "reward_deltas"):
+        assert np.array_equal(getattr(lateral, name), getattr(both, name)[keep])
+
+
 def test_near_miss_terms_price_alternatives_that_stay_on_the_road():
     # the road edge at y = -1.85 and a 2 m wide ego: a box centred at y has 0.85 + y m of clearance to it
     scene = straight_road_scene().in_ego_frame()
