@@ -125,8 +125,7 @@ class RewardConfig(Section):
     infeasibility: float = _f(0.0, "weight of the kinematic-infeasibility term (off by default)", ge=0)
     near_edge: float = _f(0.0, "weight of the near-miss cost to road edges: 1 - clearance / near_m per waypoint, "
                                "clipped to [0, 1] (off by default)", ge=0)
-    near_agent: float = _f(0.0, "weight of the near-miss cost to other agents' boxes, as near_edge (off by default)",
-                           ge=0)
+    near_agent: float = _f(0.0, "weight of the near-miss cost to other agents' boxes, as near_edge (off)", ge=0)
     near_m: float = _f(1.0, "the near-miss margin [m]: a clearance under it costs, linearly up to 1 at contact", gt=0)
     imitation: float = _f(0.0, "weight of the imitation cost: each waypoint's distance from the logged ego position at "
                                "its step, over imitation_m, clipped to 1 (off by default)", ge=0)
@@ -165,8 +164,9 @@ class RLConfig(Section):
     freeze: str = _f("none", "train only the decoder and the value head: none | vision (the ViT is fixed) | encoder "
                              "(the ViT, the prompt encoder and the token table); the reference shares that pass",
                      choices=("none", "vision", "encoder"))
-    pg_tokens: str = _f("all", "tokens the policy gradient acts on: all | integers (not those that start a number's "
-                               "fraction, \".13\"); the KL covers every token", choices=("all", "integers"))
+    pg_tokens: str = _f("all", "tokens the sampled policy gradient acts on: all | integers (not those that start a "
+                               "number's fraction, \".13\") | none (rl.counterfactual's term alone); the KL covers "
+                               "every token", choices=("all", "integers", "none"))
     counterfactual: float = _f(0.0, "weight of the expected gradient over each waypoint's integer values near the "
                                     "sampled one, priced by the actors (magnified.rl.alternatives); 0 = off", ge=0)
     counterfactual_radius: float = _f(4.0, "rl.counterfactual: the alternatives' reach [m] from the sampled value", gt=0)

@@ -70,10 +70,13 @@ class RLFTLearner:
     def __init__(self, policy, reference, cfg: Config, step: int = 0, tokenizer=None):
         self.policy, self.reference, self.cfg, self.step_count = policy, reference, cfg, step
         self.pg_skip = None  # (V,) bool: tokens the policy gradient leaves out (rl.pg_tokens)
-        if cfg.rl.pg_tokens == "integers":
+        if cfg.rl.pg_tokens == "none" and cfg.rl.counterfactual <= 0:
+            raise ValueError("rl.pg_tokens = none leaves only the KL to train: set rl.counterfactual > 0")
+        if cfg.rl.pg_tokens != "all":
             if tokenizer is None:
-                raise ValueError("rl.pg_tokens = integers needs the tokenizer, to find the fraction tokens")
-            self.pg_skip = torch.from_numpy(fraction_tokens(tokenizer)).to(policy.device)
+                raise ValueError(f"rl.pg_tokens = {cfg.rl.pg_tokens} needs the tokenizer, to find the fraction tokens")
+            skip = fraction_tokens(tokenizer) | (cfg.rl.pg_tokens == "none")  # none: every token
+            self.pg_skip = torch.from_numpy(skip).to(policy.device)
         if cfg.rl.freeze != "none":
             freeze_part(policy, reference, cfg.rl.freeze)
         head = {id(p) for p in policy.value_head.parameters()}

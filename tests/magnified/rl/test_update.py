@@ -63,6 +63,22 @@ def test_pg_tokens_integers_leaves_the_fraction_tokens_out(tiny):
         RLFTLearner(integers.policy, integers.reference, integers.cfg)
 
 
+def test_pg_tokens_none_leaves_only_the_counterfactual_term(tiny):
+    cfg, tok = tiny
+    b = batch(tok)  # no alternatives: with the sampled term off, nothing is left of the policy gradient
+    pg = []
+    for tokens in ("all", "none"):
+        learner = fresh(cfg, tok, baseline="value", pg_tokens=tokens, counterfactual=1.0)
+        shared, ref = learner.reference_pass(b, warming=False)
+        logits, values = learner.train_forward(b.images, b.prompt_ids, b.prompt_mask, b.actions, **shared)
+        out = learner.loss(logits, ref, values, b)
+        pg.append(out.pg.item())
+        assert out.kl.item() >= 0 and out.value.item() > 0  # the KL and the value head still train
+    assert pg[0] != 0.0 and pg[1] == 0.0
+    with pytest.raises(ValueError, match="rl.counterfactual > 0"):
+        fresh(cfg, tok, pg_tokens="none")
+
+
 def gradients_of_one_step(learner, b):
     """The step's (clipped) gradients, with the optimizer's step left out: AdamW's first step is about
     lr * sign(g), so weights cannot show that two gradients agree to rounding."""
