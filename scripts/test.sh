@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Run the test suite (sets up .venv first). Extra arguments go to pytest.
-# MAGNIFIED_SLOW=1 also runs the long versions of the tests marked slow.
+# MAGNIFIED_SLOW=1 runs the long versions of the tests that have a short default (tests/processes.py: LONG).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh

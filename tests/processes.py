@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import codecs
 import json
+import os
 import subprocess
 import sys
 import threading
@@ -17,6 +18,9 @@ from experiments.launch import child_env, free_port, loopback_args  # noqa: F401
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = str(ROOT / "configs" / "tiny.toml")
+# MAGNIFIED_SLOW=1: the long versions of the tests that have a short default (more kills, longer waits, more
+# examples); the short ones check the same things once.
+LONG = os.environ.get("MAGNIFIED_SLOW", "") not in ("", "0")
 
 
 def env() -> dict:

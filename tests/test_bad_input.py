@@ -18,15 +18,19 @@ from sim.closed_loop_eval import main as eval_main
 from sim.compare import main as compare_main
 from sim.make_scenes import main as make_scenes_main
 from sim.scenes.cli import main as scenes_main
-from tests.processes import ROOT, TINY, env, free_port, make_tiny_run, start_learner, stop, transport_args, wait_for
+from tests.processes import ROOT, TINY, env, free_port, start_learner, stop, transport_args, wait_for
 
 PY = sys.executable
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    """(root, a finished SFT checkpoint) plus bad files beside them."""
-    root, ckpt = make_tiny_run(tmp_path_factory.mktemp("bad"))
+def run(tiny_run, tmp_path_factory):
+    """(root, a finished SFT checkpoint) plus bad files beside them: root links the shared tiny run's scenes and
+    SFT run, which stay as they are."""
+    shared, ckpt = tiny_run
+    root = tmp_path_factory.mktemp("bad")
+    for name in ("train", "eval", "sft"):
+        (root / name).symlink_to(shared / name, target_is_directory=True)
     (root / "junk.tfrecord").write_bytes(b"garbage, not a TFRecord file")
     shard = sorted((root / "train").iterdir())[0]
     (root / "cut.tfrecord").write_bytes(shard.read_bytes()[:300])

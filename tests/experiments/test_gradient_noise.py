@@ -7,7 +7,6 @@ import pytest
 
 from experiments import gradient_noise
 from magnified.io.archive import iter_archive
-from magnified.io.checkpoint import latest_checkpoint
 from tests.fixtures import write_archive
 from tests.processes import ROOT
 
@@ -22,14 +21,12 @@ def run(*args):
 
 
 @pytest.fixture(scope="module")
-def tiny_rlft(tmp_path_factory):
+def tiny_rlft(tiny_run, tmp_path_factory):
+    """(root, init): a 2-step serial RLFT run in root/rlft from the shared tiny SFT checkpoint."""
+    scenes, init = tiny_run
     root = tmp_path_factory.mktemp("noise")
-    run("-m", "sim.make_scenes", "--config", TINY, "--out", str(root / "train"), "--num-scenes", "8", "--seed", "5")
-    run("-m", "learner", "--stage", "sft", "--config", TINY, "--scenes", str(root / "train" / "*"),
-        "--eval-scenes", str(root / "train" / "*"), "--out", str(root / "sft"), "--max-steps", "1")
-    init = latest_checkpoint(root / "sft")
     run("-m", "learner", "--serial", "--config", TINY, "--init", str(init), "--out", str(root / "rlft"),
-        "--scenes", str(root / "train" / "*"), "--max-steps", "2")
+        "--scenes", str(scenes / "train" / "*"), "--max-steps", "2")
     return root, init
 
 

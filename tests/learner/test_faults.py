@@ -9,7 +9,6 @@ import subprocess
 import sys
 import time
 
-import pytest
 import torch
 from safetensors import safe_open
 from safetensors.torch import load_file
@@ -17,17 +16,12 @@ from safetensors.torch import load_file
 from magnified.io.archive import archive_files, iter_archive
 from magnified.io.checkpoint import OPTIMIZER_META, checkpoint_dir, latest_checkpoint, read_state
 from magnified.config import load_config
-from tests.processes import (ROOT, TINY, actor_children, env, finish, free_port, last_step, make_tiny_run, read_progress,
+from tests.processes import (LONG, ROOT, TINY, actor_children, env, finish, free_port, last_step, read_progress,
                              start_actors, start_learner, stop, wait_for)
 
 RUN = "rlft"  # the run name: the basename of the learner's --out
 MAX_LAG = load_config(TINY).rl.max_policy_lag
 
-
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    """Tiny scenes and a tiny SFT checkpoint, made once for the module."""
-    return make_tiny_run(tmp_path_factory.mktemp("faults"))
 
 
 def steps_per_s(run_dir, start_unix_s: float, end_unix_s: float) -> float:
@@ -128,9 +122,9 @@ def test_hung_actor_does_not_stall_training(tiny_run, tmp_path):
 
 
 def test_random_actor_kills_with_replacements(tiny_run, tmp_path):
-    """kill -9 a random actor 3 times at random steps and start a replacement each time: training goes on
-    until SIGTERM, which checkpoints its last step; every replacement's rollouts are trained on, and no policy
-    version goes backwards."""
+    """kill -9 a random actor at a random step, 3 times with MAGNIFIED_SLOW, and start a replacement each time:
+    training goes on until SIGTERM, which checkpoints its last step; every replacement's rollouts are trained on,
+    and no policy version goes backwards."""
     root, init = tiny_run
     port = free_port()
     out = tmp_path / RUN
@@ -140,7 +134,7 @@ def test_random_actor_kills_with_replacements(tiny_run, tmp_path):
     killed, replacements = [], {}  # replacement actor pid -> the learner's policy version when it started
     try:
         wait_for(lambda: last_step(out) >= 5, 120, "5 learner steps")
-        for k in range(3):
+        for k in range(3 if LONG else 1):
             at = last_step(out) + rng.randint(3, 12)
             wait_for(lambda: last_step(out) >= at, 60, f"learner step {at}")
             victim = actors.pop(rng.randrange(len(actors)))

@@ -67,8 +67,7 @@ def test_the_generators_are_reproducible():
 
 # ----------------------------------------------------------------------------- against a real learner process
 
-# tiny_run is the shared module fixture: tiny scenes and a tiny SFT checkpoint.
-from test_rlft_processes import finish, free_port, start_actors, start_learner, stop, tiny_run  # noqa: E402,F401
+from test_rlft_processes import finish, free_port, start_actors, start_learner, stop  # noqa: E402
 from tests.bare_peer import open_bare_peer  # noqa: E402
 from tests.processes import Drained, read_progress, wait_for  # noqa: E402
 

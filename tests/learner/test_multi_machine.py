@@ -5,7 +5,6 @@ from __future__ import annotations
 import socket
 import sys
 
-import pytest
 
 from magnified.io.archive import iter_archive
 from tests.processes import (
@@ -14,16 +13,11 @@ from tests.processes import (
     finish,
     free_port,
     make_pki,
-    make_tiny_run,
     read_progress,
     stop,
     wait_for,
 )
 
-
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    return make_tiny_run(tmp_path_factory.mktemp("multi"))
 
 
 def listening(port: int) -> bool:

@@ -8,20 +8,14 @@ import subprocess
 import sys
 
 import numpy as np
-import pytest
 
 from magnified.config import load_config
 from magnified.inputs.codec import upsample
 from magnified.io.archive import iter_archive
 from magnified.io.checkpoint import latest_checkpoint, read_state
-from tests.processes import (ROOT, TINY, actor_children, env, finish, free_port, make_tiny_run, start_actors,
+from tests.processes import (ROOT, TINY, actor_children, env, finish, free_port, start_actors,
                              start_learner, stop, wait_for)
 
-
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    """Tiny scenes and a tiny SFT checkpoint, made once for the module."""
-    return make_tiny_run(tmp_path_factory.mktemp("rlft"))
 
 
 def test_learner_and_two_actors_train_and_archive(tiny_run, tmp_path):

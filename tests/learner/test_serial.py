@@ -7,7 +7,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 from safetensors.numpy import load_file
 
 from magnified.io.archive import iter_archive
@@ -24,28 +23,21 @@ def run(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
     return proc
 
 
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    root = tmp_path_factory.mktemp("serial")
-    for split, n, seed in (("train", 12, 3), ("eval", 4, 4)):
-        run("-m", "sim.make_scenes", "--config", TINY, "--out", str(root / split), "--num-scenes", str(n),
-            "--seed", str(seed))
-    run("-m", "learner", "--stage", "sft", "--config", TINY, "--scenes", str(root / "train" / "*"),
-        "--eval-scenes", str(root / "eval" / "*"), "--out", str(root / "sft"), "--max-steps", "2")
-    return root, latest_checkpoint(root / "sft")
-
-
 def serial(root, init, out, steps: int, *extra: str) -> subprocess.CompletedProcess:
     return run("-m", "learner", "--serial", "--config", TINY, "--init", str(init), "--out", str(out),
                "--scenes", str(root / "train" / "*"), "--max-steps", str(steps), *extra)
 
 
-def test_serial_rlft_trains_on_policy_and_is_deterministic(tiny, tmp_path):
-    root, init = tiny
+def test_serial_rlft_trains_on_policy_is_deterministic_and_resumes(tiny_run, tmp_path):
+    """Every batch on-policy; a run stopped after 2 steps and resumed to 4 samples exactly what an uninterrupted
+    4-step run of the same command did."""
+    root, init = tiny_run
     serial(root, init, tmp_path / "a", 4)
-    serial(root, init, tmp_path / "b", 4)
+    serial(root, init, tmp_path / "b", 2)
+    serial(root, init, tmp_path / "b", 4, "--resume")
     state = read_state(latest_checkpoint(tmp_path / "a"))
     assert state["step"] == 4 and state["policy_version"] == 4
+    assert read_state(latest_checkpoint(tmp_path / "b"))["step"] == 4
     rollouts = list(iter_archive(tmp_path / "a" / "rollouts"))
     assert len(rollouts) == 4 * 4  # 4 steps of the tiny batch (4)
     assert {r.actor_id for r in rollouts} == {"serial"}
@@ -57,21 +49,10 @@ def test_serial_rlft_trains_on_policy_and_is_deterministic(tiny, tmp_path):
     assert any(not np.array_equal(before[k], after[k]) for k in before if k in after), "the policy changed"
 
 
-def test_serial_resume_continues_the_same_run(tiny, tmp_path):
-    root, init = tiny
-    serial(root, init, tmp_path / "full", 4)
-    serial(root, init, tmp_path / "split", 2)
-    serial(root, init, tmp_path / "split", 4, "--resume")
-    assert read_state(latest_checkpoint(tmp_path / "split"))["step"] == 4
-    full = [r.output_ids.tolist() for r in iter_archive(tmp_path / "full" / "rollouts")]
-    split = [r.output_ids.tolist() for r in iter_archive(tmp_path / "split" / "rollouts")]
-    assert split == full, "a resumed serial run samples exactly what the uninterrupted one did"
-
-
-def test_serial_rlft_with_a_frozen_encoder_and_a_value_warm_up(tiny, tmp_path):
+def test_serial_rlft_with_a_frozen_encoder_and_a_value_warm_up(tiny_run, tmp_path):
     """rl.freeze = encoder keeps the ViT, the prompt encoder and the token table as SFT left them; the
     value warm-up step comes on top of rl.steps and moves only the value head."""
-    root, init = tiny
+    root, init = tiny_run
     run("-m", "learner", "--serial", "--config", TINY, "--init", str(init), "--out", str(tmp_path / "frozen"),
         "--scenes", str(root / "train" / "*"), "--set", "rl.freeze=encoder", "--set", "rl.value_warmup_steps=1",
         "--set", "rl.steps=2")
@@ -85,10 +66,10 @@ def test_serial_rlft_with_a_frozen_encoder_and_a_value_warm_up(tiny, tmp_path):
         assert same == name.startswith(frozen) or name.startswith("value_head"), name
 
 
-def test_serial_rlft_on_branched_closed_loop_drives_with_informative_scenes(tiny, tmp_path):
+def test_serial_rlft_on_branched_closed_loop_drives_with_informative_scenes(tiny_run, tmp_path):
     """actor.branching: every archived rollout is a plan of a group of 2 forked at one re-plan point of a drive;
     rl.scene_selection = informative runs alongside (the screening needs groups)."""
-    root, init = tiny
+    root, init = tiny_run
     serial(root, init, tmp_path / "b", 2, "--set", "actor.mode=closed_loop", "--set", "actor.branching=true",
            "--set", "actor.replan_every=40", "--set", "actor.samples_per_scene=2", "--set", "rl.baseline=group",
            "--set", "rl.scene_selection=informative")  # 2 re-plans x 2 branches: one scene fills a batch of 4
@@ -101,8 +82,8 @@ def test_serial_rlft_on_branched_closed_loop_drives_with_informative_scenes(tiny
     assert read_state(latest_checkpoint(tmp_path / "b"))["step"] == 2
 
 
-def test_serial_rlft_with_median_plans_archives_them_beside_the_samples(tiny, tmp_path):
-    root, init = tiny
+def test_serial_rlft_with_median_plans_archives_them_beside_the_samples(tiny_run, tmp_path):
+    root, init = tiny_run
     serial(root, init, tmp_path / "m", 2, "--set", "rl.counterfactual=3", "--set", "actor.median_plans=true",
            "--set", "rl.batch_size=6", "--set", "actor.samples_per_scene=2")
     rollouts = list(iter_archive(tmp_path / "m" / "rollouts"))
@@ -113,10 +94,10 @@ def test_serial_rlft_with_median_plans_archives_them_beside_the_samples(tiny, tm
     assert "4 groups of plans" in proc.stdout
 
 
-def test_serial_rlft_saves_the_weight_average_and_resumes_from_the_raw_weights(tiny, tmp_path):
+def test_serial_rlft_saves_the_weight_average_and_resumes_from_the_raw_weights(tiny_run, tmp_path):
     """rl.ema_decay: model.safetensors is the average, train_weights.safetensors the raw weights, and a resumed
     run trains on from the raw ones, ending where the uninterrupted run ends."""
-    root, init = tiny
+    root, init = tiny_run
     ema = ("--set", "rl.ema_decay=0.9")
     serial(root, init, tmp_path / "full", 4, *ema)
     serial(root, init, tmp_path / "split", 2, *ema)
