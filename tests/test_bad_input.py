@@ -130,7 +130,7 @@ def test_bad_input_gives_one_error_line(run, case, capsys):
         assert expected in one_error_line_in_process(make(root, ckpt), capsys)
 
 
-def test_a_flipped_byte_in_a_checkpoint_is_refused_by_learner_and_evaluator(run, tmp_path):
+def test_a_flipped_byte_in_a_checkpoint_is_refused_by_learner_and_evaluator(run, tmp_path, capsys):
     root, ckpt = run
     for name in ("model.safetensors", "config.toml", "tokenizer.json"):
         damaged = tmp_path / name
@@ -138,10 +138,11 @@ def test_a_flipped_byte_in_a_checkpoint_is_refused_by_learner_and_evaluator(run,
         data = bytearray((damaged / name).read_bytes())
         data[-20] ^= 0x04
         (damaged / name).write_bytes(bytes(data))
-        line = one_error_line(learner("--serial", "--init", str(damaged), "--scenes", str(root / "train"), "--out",
-                                      str(tmp_path / f"r-{name}"), "--max-steps", "1"))
+        line = one_error_line_in_process(learner("--serial", "--init", str(damaged), "--scenes", str(root / "train"),
+                                                 "--out", str(tmp_path / f"r-{name}"), "--max-steps", "1"), capsys)
         assert f"{damaged / name}: sha256 differs" in line
-        assert f"{damaged / name}: sha256 differs" in one_error_line(evaluate(damaged, root / "eval", tmp_path / "e"))
+        line = one_error_line_in_process(evaluate(damaged, root / "eval", tmp_path / "e"), capsys)
+        assert f"{damaged / name}: sha256 differs" in line
 
 
 def wait_listening(learner_proc, out: Path | None = None) -> None:
