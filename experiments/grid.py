@@ -16,6 +16,7 @@ DEFAULT_RLFT = "w_o=0.5"
 NO_REWARD = "no_reward"
 SHUFFLED = "shuffled"
 CLOSED_LOOP = "closed_loop"
+ALTERNATIVES = "alternatives"
 RLFT_VARIANTS: dict[str, tuple[str, ...]] = {
     "w_o=0": ("reward.w_o=0.0",),
     "w_o=0.25": ("reward.w_o=0.25",),
@@ -41,6 +42,10 @@ RLFT_VARIANTS: dict[str, tuple[str, ...]] = {
     # The expected policy gradient over each waypoint's integer tokens, from the actors' counterfactual costs
     # (docs/design.md); the actors take the setting too.
     "counterfactual=3": ("rl.counterfactual=3",),
+    # The strongest setting measured (docs/notebook.md, "Driving less far"): those alternatives alone train, priced
+    # on each scene's median plan too, at 3x the learning rate.
+    ALTERNATIVES: ("rl.counterfactual=30", "rl.pg_tokens=none", "actor.median_plans=true", "rl.alpha=0.3",
+                   "reward.imitation=0.2", "rl.ema_decay=0.95", "rl.lr_peak=2.4e-4"),
 }
 CLAIM_CELLS = (DEFAULT_RLFT, NO_REWARD, SHUFFLED, CLOSED_LOOP)  # run on several RL seeds per SFT seed (--rl-seeds)
 CLOSED_CELLS = (DEFAULT_RLFT, CLOSED_LOOP)  # the RLFT cells evaluated closed loop too
@@ -48,7 +53,7 @@ DEFAULT_ALPHA = "0.7"  # configs/default.toml's rl.alpha: the DEFAULT_RLFT cell 
 W_O_SWEEP = ("w_o=0", "w_o=0.25", DEFAULT_RLFT, "w_o=0.75", "w_o=1")
 ALPHA_SWEEP = ("alpha=0", "alpha=0.1", "alpha=0.3", "alpha=0.5", DEFAULT_RLFT)
 LEVEL_SWEEP = (DEFAULT_RLFT, "sequence")
-COUNTERFACTUAL_SWEEP = (DEFAULT_RLFT, "counterfactual=3")
+COUNTERFACTUAL_SWEEP = (DEFAULT_RLFT, "counterfactual=3", ALTERNATIVES)
 ABLATION_COLUMNS = (("ade_8s", "ADE@8s [m]"), ("overlap_rate", "Overlap Rate"), ("offroad_rate", "Off-Road Rate"),
                     ("route_progress", "Route Progress"), ("parse_failure_rate", "Parse failures"))
 OPEN_LOOP_K = 80  # re-plan period = the 8 s horizon at 10 Hz: the t0 plan is executed, i.e. open loop

@@ -7,9 +7,9 @@ import math
 from pathlib import Path
 
 from experiments.claims import RATE_LABELS, comparison_line, sampled_line
-from experiments.grid import (ABLATION_COLUMNS, ALPHA_SWEEP, CLOSED_LOOP, COUNTERFACTUAL_SWEEP, DEFAULT_ALPHA,
-                              DEFAULT_RLFT, LEVEL_SWEEP, NO_REWARD, RLFT_VARIANTS, SFT_LABELS, SFT_VARIANTS, SHUFFLED,
-                              W_O_SWEEP, eval_dir, rlft_dir)
+from experiments.grid import (ABLATION_COLUMNS, ALPHA_SWEEP, ALTERNATIVES, CLOSED_LOOP, COUNTERFACTUAL_SWEEP,
+                              DEFAULT_ALPHA, DEFAULT_RLFT, LEVEL_SWEEP, NO_REWARD, RLFT_VARIANTS, SFT_LABELS,
+                              SFT_VARIANTS, SHUFFLED, W_O_SWEEP, eval_dir, rlft_dir)
 from experiments.report import IMITATION_COLUMNS, PLANNING_COLUMNS, decoding, replan_period
 from magnified.rl.trend import TREND_PREFACE, run_trend, trend_line
 from sim.compare import Comparison, compare_dirs, compare_pooled, verdict, write_outputs
@@ -89,6 +89,8 @@ def rlft_label(variant: str) -> str:
         return "RLFT, shuffled reward (control)"
     if variant == CLOSED_LOOP:
         return "RLFT, closed-loop actors"
+    if variant == ALTERNATIVES:
+        return "RLFT, the alternatives alone (λ = 30, median plans too)"
     key, value = variant.split("=")
     return f"RLFT, {'α' if key == 'alpha' else key} = {value}"
 

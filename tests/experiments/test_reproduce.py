@@ -75,7 +75,7 @@ def test_plan_counts_the_whole_grid_and_resumes_interrupted_training(tmp_path, c
     args = reproduce.parse_args(["--out", str(tmp_path), "--seeds", "0", "1"])
     steps = reproduce.plan(args)
     names = [s.name for s in steps]
-    rl_runs = 10 + 4 * 3  # the ablations once, the claim's cells (w_o = 0.5, both controls, closed loop) on 3 RL seeds
+    rl_runs = 11 + 4 * 3  # the ablations once, the claim's cells (w_o = 0.5, both controls, closed loop) on 3 RL seeds
     # SFT runs, their evals (SFT closed loop with log and IDM agents too), RLFT runs, their evals (the open- and
     # the closed-loop cell closed loop too, with log and IDM agents)
     per_seed = 3 + 5 + rl_runs + rl_runs + 2 * 2 * 3
@@ -96,6 +96,9 @@ def test_plan_counts_the_whole_grid_and_resumes_interrupted_training(tmp_path, c
     assert "--samples" not in by_name["eval/open/rlft_w_o0.25_s0_r0"].argv
     counterfactual = by_name["rlft/counterfactual3_s0_r0"]  # rl.* flags go to the learner and its actors alike
     assert "--set=rl.counterfactual=3" in counterfactual.argv and "--set=rl.counterfactual=3" in counterfactual.companion
+    alone = by_name["rlft/alternatives_s0_r0"]
+    assert "--set=rl.pg_tokens=none" in alone.companion and "--set=actor.median_plans=true" in alone.companion
+    assert "--set=reward.imitation=0.2" in alone.argv and not any("reward." in a for a in alone.companion)
     closed = by_name["eval/closed/sft_s0"].argv
     assert closed[closed.index("--num-scenes") + 1] == "500" and "--replan-every" not in closed
     assert "--agents" not in closed and "--agents" in by_name["eval/closed_idm/rlft_closed_loop_s1_r2"].argv
