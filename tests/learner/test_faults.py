@@ -23,7 +23,6 @@ RUN = "rlft"  # the run name: the basename of the learner's --out
 MAX_LAG = load_config(TINY).rl.max_policy_lag
 
 
-
 def steps_per_s(run_dir, start_unix_s: float, end_unix_s: float) -> float:
     """The learner's training steps per second between two wall-clock times, from RUN/progress.jsonl."""
     steps = [p["step"] for p in read_progress(run_dir) if start_unix_s <= p["unix_s"] < end_unix_s]

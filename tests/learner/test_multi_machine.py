@@ -19,7 +19,6 @@ from tests.processes import (
 )
 
 
-
 def listening(port: int) -> bool:
     with socket.socket() as s:
         return s.connect_ex(("127.0.0.1", port)) == 0

@@ -17,7 +17,6 @@ from tests.processes import (ROOT, TINY, actor_children, env, finish, free_port,
                              start_learner, stop, wait_for)
 
 
-
 def test_learner_and_two_actors_train_and_archive(tiny_run, tmp_path):
     root, init = tiny_run
     port = free_port()
