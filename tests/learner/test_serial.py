@@ -43,7 +43,8 @@ def test_serial_rlft_trains_on_policy_is_deterministic_and_resumes(tiny_run, tmp
     assert {r.actor_id for r in rollouts} == {"serial"}
     assert [r.policy_version for r in rollouts] == [v for v in range(4) for _ in range(4)], "every batch on-policy"
     again = list(iter_archive(tmp_path / "b" / "rollouts"))
-    assert [r.output_ids.tolist() for r in again] == [r.output_ids.tolist() for r in rollouts]
+    assert [r.output_ids.tolist() for r in again] == [r.output_ids.tolist() for r in rollouts], \
+        "a resumed serial run samples exactly what the uninterrupted one did"
     before = load_file(str(Path(init) / "model.safetensors"))
     after = load_file(str(latest_checkpoint(tmp_path / "a") / "model.safetensors"))
     assert any(not np.array_equal(before[k], after[k]) for k in before if k in after), "the policy changed"
