@@ -11,6 +11,7 @@ import json
 import re
 import signal
 import statistics
+import subprocess
 import sys
 import threading
 import time
@@ -137,7 +138,7 @@ def test_learner_counts_a_hypothesis_flood_and_keeps_its_step_rate(tiny_run, tmp
     port, out = free_port(), tmp_path / "rlft"
     vocab = load_tokenizer(init).vocab_size
     publisher = Drained([sys.executable, __file__, "publish", str(port), out.name, str(NUM_MESSAGES), str(vocab),
-                         str(WINDOW_STEPS)])
+                         str(WINDOW_STEPS)], stdin=subprocess.PIPE)
     learner = start_learner(root, init, out, port, 100_000, "--set", "rl.ckpt_every=100000")
     actors = None
     try:  # the actor starts once the messages are drawn: till then the learner waits, and drawing has the CPU
@@ -148,10 +149,16 @@ def test_learner_counts_a_hypothesis_flood_and_keeps_its_step_rate(tiny_run, tmp
                  "the fuzz publisher to time the learner")
         assert "flood" in _events(publisher.output()), f"no flood:\n{publisher.output()[-3000:]}"
         rss = RssPeak(learner.pid)
-        events = _events(finish(publisher, 300))
-        assert publisher.returncode == 0, publisher.output()[-3000:]
-        report, total = events["done"], sum(events["done"]["expected"].values())
+        wait_for(lambda: "sent" in _events(publisher.output()) or publisher.poll() is not None, 300,
+                 "the fuzz publisher to send its messages")
+        assert "sent" in _events(publisher.output()), f"not sent:\n{publisher.output()[-3000:]}"
+        report = _events(publisher.output())["sent"]
+        total = sum(report["expected"].values())
         wait_for(lambda: _counted_at(read_progress(out), total) is not None, 240, f"all {total} rejections counted")
+        publisher.stdin.write("close\n")
+        publisher.stdin.flush()
+        assert "done" in _events(finish(publisher, 60)) and publisher.returncode == 0, publisher.output()[-3000:]
+        events = _events(publisher.output())
         ready, flood = events["ready"]["step"], events["flood"]["step"]
         counted = _counted_at(read_progress(out), total)
         before = step_durations(read_progress(out), ready, flood)
@@ -219,7 +226,8 @@ def _wait_until(step: Callable[[], int], at_least: int, wait_s: float) -> int:
 
 def publish(port: int, run: str, n: int, vocab_size: int, before_steps: int, wait_s: float = 240.0) -> None:
     """Draw `n` bad messages; once the learner has trained `before_steps` steps after that, put them on its
-    rollouts topic (BLOCK, RELIABLE). Events: drawn, ready (the learner trains), flood (sending), done (with the expected counts)."""
+    rollouts topic (BLOCK, RELIABLE), and keep the session open until a line comes on stdin. Events: drawn, ready
+    (the learner trains), flood (sending), sent (with the expected counts), done (closed)."""
     import zenoh
 
     target = tiny_target(vocab_size, run)
@@ -237,11 +245,13 @@ def publish(port: int, run: str, n: int, vocab_size: int, before_steps: int, wai
         print(json.dumps({"event": "flood", "step": flood}), flush=True)
         for msg, _ in drawn.messages:
             pub.put(msg.payload)
-        last_step = step()
-        time.sleep(1.0)  # let the session deliver before it closes
-    print(json.dumps({"event": "done", "sent": len(drawn.messages), "last_step": last_step,
-                      "expected": dict(expected), "still_valid": drawn.still_valid, "repeated": drawn.repeated,
-                      "kinds": dict(Counter(m.kind for m, _ in drawn.messages))}), flush=True)
+        print(json.dumps({"event": "sent", "sent": len(drawn.messages), "last_step": step(),
+                          "expected": dict(expected), "still_valid": drawn.still_valid, "repeated": drawn.repeated,
+                          "kinds": dict(Counter(m.kind for m, _ in drawn.messages))}), flush=True)
+        # put() returns once a message is queued, not delivered: closing now would drop what a slow learner has not
+        # read yet. The session stays open until the test has seen every message counted (a line on stdin).
+        sys.stdin.readline()
+    print(json.dumps({"event": "done"}), flush=True)
 
 
 if __name__ == "__main__":
