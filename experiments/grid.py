@@ -16,7 +16,11 @@ DEFAULT_RLFT = "w_o=0.5"
 NO_REWARD = "no_reward"
 SHUFFLED = "shuffled"
 CLOSED_LOOP = "closed_loop"
-ALTERNATIVES = "alternatives"
+SAMPLED = "sampled"
+# The sampled token-level policy gradient (REINFORCE with the leave-one-out baseline), as the default ran it before
+# the alternatives replaced it: the cells that study that gradient start from these.
+SAMPLED_GRADIENT = ("rl.counterfactual=0", "rl.pg_tokens=all", "actor.median_plans=false", "rl.alpha=0.7",
+                    "reward.imitation=0.0", "rl.ema_decay=0.0", "rl.lr_peak=8e-5")
 RLFT_VARIANTS: dict[str, tuple[str, ...]] = {
     "w_o=0": ("reward.w_o=0.0",),
     "w_o=0.25": ("reward.w_o=0.25",),
@@ -25,12 +29,15 @@ RLFT_VARIANTS: dict[str, tuple[str, ...]] = {
     "w_o=1": ("reward.w_o=1.0",),
     "alpha=0": ("rl.alpha=0.0",),
     "alpha=0.1": ("rl.alpha=0.1",),
-    "alpha=0.3": ("rl.alpha=0.3",),
     "alpha=0.5": ("rl.alpha=0.5",),
-    # Sequence level puts the summed cost on the last token; it needs gamma = 1 (the default) to reach the others.
-    "sequence": ("reward.level=sequence", "rl.gamma=1.0"),
-    # The control: the default cell's 40 updates with every reward 0. What it changes against SFT is what the
-    # update does with no signal (the fresh value head's errors, whitened, and the sampling noise).
+    "alpha=0.7": ("rl.alpha=0.7",),
+    # The default trains through each waypoint's counterfactual alternatives (docs/design.md), which price every
+    # waypoint by its own costs: the reward's level matters to the sampled gradient only, so the level ablation
+    # runs on it. Sequence level puts the summed cost on the last token; it needs gamma = 1 to reach the others.
+    SAMPLED: SAMPLED_GRADIENT,
+    "sequence": (*SAMPLED_GRADIENT, "reward.level=sequence", "rl.gamma=1.0"),
+    # The control: the default cell's updates with every reward 0. What it changes against SFT is what the
+    # update does with no signal.
     NO_REWARD: ("reward.scale=0.0",),
     # The fairer control: the same rewards, each batch's permuted across its plans (the same scale and baseline,
     # no link between a plan and its reward). RLFT must beat it, not only SFT.
@@ -39,21 +46,17 @@ RLFT_VARIANTS: dict[str, tuple[str, ...]] = {
     # steps and batch, so the same rollout budget). Evaluated beside it open loop and closed loop with log
     # and with IDM agents.
     CLOSED_LOOP: ("actor.mode=closed_loop",),
-    # The expected policy gradient over each waypoint's integer tokens, from the actors' counterfactual costs
-    # (docs/design.md); the actors take the setting too.
-    "counterfactual=3": ("rl.counterfactual=3",),
-    # The strongest setting measured (docs/notebook.md, "Driving less far"): those alternatives alone train, priced
-    # on each scene's median plan too, at 3x the learning rate.
-    ALTERNATIVES: ("rl.counterfactual=30", "rl.pg_tokens=none", "actor.median_plans=true", "rl.alpha=0.3",
-                   "reward.imitation=0.2", "rl.ema_decay=0.95", "rl.lr_peak=2.4e-4"),
+    # The sampled gradient with a little of the alternatives' expected gradient beside it.
+    "counterfactual=3": (*(f for f in SAMPLED_GRADIENT if not f.startswith("rl.counterfactual=")),
+                         "rl.counterfactual=3"),
 }
 CLAIM_CELLS = (DEFAULT_RLFT, NO_REWARD, SHUFFLED, CLOSED_LOOP)  # run on several RL seeds per SFT seed (--rl-seeds)
 CLOSED_CELLS = (DEFAULT_RLFT, CLOSED_LOOP)  # the RLFT cells evaluated closed loop too
-DEFAULT_ALPHA = "0.7"  # configs/default.toml's rl.alpha: the DEFAULT_RLFT cell is the alpha sweep's 0.7
+DEFAULT_ALPHA = "0.3"  # configs/default.toml's rl.alpha: the DEFAULT_RLFT cell is the alpha sweep's 0.3
 W_O_SWEEP = ("w_o=0", "w_o=0.25", DEFAULT_RLFT, "w_o=0.75", "w_o=1")
-ALPHA_SWEEP = ("alpha=0", "alpha=0.1", "alpha=0.3", "alpha=0.5", DEFAULT_RLFT)
-LEVEL_SWEEP = (DEFAULT_RLFT, "sequence")
-COUNTERFACTUAL_SWEEP = (DEFAULT_RLFT, "counterfactual=3", ALTERNATIVES)
+ALPHA_SWEEP = ("alpha=0", "alpha=0.1", DEFAULT_RLFT, "alpha=0.5", "alpha=0.7")
+LEVEL_SWEEP = (SAMPLED, "sequence")
+COUNTERFACTUAL_SWEEP = (SAMPLED, "counterfactual=3", DEFAULT_RLFT)
 ABLATION_COLUMNS = (("ade_8s", "ADE@8s [m]"), ("overlap_rate", "Overlap Rate"), ("offroad_rate", "Off-Road Rate"),
                     ("route_progress", "Route Progress"), ("parse_failure_rate", "Parse failures"))
 OPEN_LOOP_K = 80  # re-plan period = the 8 s horizon at 10 Hz: the t0 plan is executed, i.e. open loop

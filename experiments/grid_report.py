@@ -7,8 +7,8 @@ import math
 from pathlib import Path
 
 from experiments.claims import RATE_LABELS, comparison_line, sampled_line
-from experiments.grid import (ABLATION_COLUMNS, ALPHA_SWEEP, ALTERNATIVES, CLOSED_LOOP, COUNTERFACTUAL_SWEEP,
-                              DEFAULT_ALPHA, DEFAULT_RLFT, LEVEL_SWEEP, NO_REWARD, RLFT_VARIANTS, SFT_LABELS,
+from experiments.grid import (ABLATION_COLUMNS, ALPHA_SWEEP, CLOSED_LOOP, COUNTERFACTUAL_SWEEP,
+                              DEFAULT_ALPHA, DEFAULT_RLFT, LEVEL_SWEEP, NO_REWARD, RLFT_VARIANTS, SAMPLED, SFT_LABELS,
                               SFT_VARIANTS, SHUFFLED, W_O_SWEEP, eval_dir, rlft_dir)
 from experiments.report import IMITATION_COLUMNS, PLANNING_COLUMNS, decoding, replan_period
 from magnified.rl.trend import TREND_PREFACE, run_trend, trend_line
@@ -80,17 +80,19 @@ def md_table(rows: dict[str, dict], labels: dict[str, str], columns) -> str:
 
 def rlft_label(variant: str) -> str:
     if variant == DEFAULT_RLFT:
-        return f"RLFT (w_o = 0.5, α = {DEFAULT_ALPHA}, token)"
+        return f"RLFT (w_o = 0.5, α = {DEFAULT_ALPHA}, the alternatives, λ = 30)"
+    if variant == SAMPLED:
+        return "RLFT, the sampled gradient (λ = 0, α = 0.7, token level)"
     if variant == "sequence":
-        return "RLFT, sequence-level reward"
+        return "RLFT, the sampled gradient, sequence-level reward"
+    if variant == "counterfactual=3":
+        return "RLFT, the sampled gradient and λ = 3"
     if variant == NO_REWARD:
         return "RLFT, no reward (control)"
     if variant == SHUFFLED:
         return "RLFT, shuffled reward (control)"
     if variant == CLOSED_LOOP:
         return "RLFT, closed-loop actors"
-    if variant == ALTERNATIVES:
-        return "RLFT, the alternatives alone (λ = 30, median plans too)"
     key, value = variant.split("=")
     return f"RLFT, {'α' if key == 'alpha' else key} = {value}"
 

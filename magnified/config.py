@@ -235,8 +235,8 @@ class ActorConfig(Section):
     branching: bool = _f(False, "closed loop on log scenes: fork samples_per_scene plans from the same state at every "
                                 "re-plan point of one drive, each continued with the median plan to the horizon "
                                 "(a group baseline per re-plan point; sim.branching)")
-    median_plans: bool = _f(False, "open loop: also decode each scene's median plan, the one evaluation scores, and "
-                                   "train it through its counterfactual alternatives only (needs rl.counterfactual > 0)")
+    median_plans: bool = _f(False, "open loop (closed loop leaves it out): also decode each scene's median plan, the one "
+                                   "evaluation scores, and train it by its alternatives (rl.counterfactual > 0)")
     median_imitation: bool = _f(True, "median plans' alternatives priced by reward.imitation too; false: safety terms only")
 
 

@@ -264,9 +264,8 @@ def rollouts_per_scene(cfg: Config) -> int:
 def collect(planner, reward: Reward, scenes: list[Scene], cfg: Config, *, run: str, actor_id: str,
             policy_version: int, seed: int, generator=None, batch_index: int = 0) -> list[RolloutData]:
     """The rollouts of cfg.actor.mode for `scenes`, cfg.actor.samples_per_scene samples each: the one entry
-    the actor processes and the serial learner share."""
-    if cfg.actor.mode == "closed_loop" and cfg.actor.median_plans:
-        raise ConfigError("actor.median_plans works open loop only (a closed-loop drive executes sampled plans)")
+    the actor processes and the serial learner share. actor.median_plans is open loop's: a closed-loop drive
+    executes its sampled plans, so closed loop leaves it out."""
     if cfg.actor.mode == "closed_loop" and cfg.actor.branching:
         if cfg.data.source == "highway":
             raise ConfigError("actor.branching forks the log simulator's state; a live highway-env episode can't be "

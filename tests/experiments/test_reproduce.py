@@ -96,9 +96,10 @@ def test_plan_counts_the_whole_grid_and_resumes_interrupted_training(tmp_path, c
     assert "--samples" not in by_name["eval/open/rlft_w_o0.25_s0_r0"].argv
     counterfactual = by_name["rlft/counterfactual3_s0_r0"]  # rl.* flags go to the learner and its actors alike
     assert "--set=rl.counterfactual=3" in counterfactual.argv and "--set=rl.counterfactual=3" in counterfactual.companion
-    alone = by_name["rlft/alternatives_s0_r0"]
-    assert "--set=rl.pg_tokens=none" in alone.companion and "--set=actor.median_plans=true" in alone.companion
-    assert "--set=reward.imitation=0.2" in alone.argv and not any("reward." in a for a in alone.companion)
+    sampled = by_name["rlft/sampled_s0_r0"]  # the sampled gradient's cells undo the default's alternatives
+    assert "--set=rl.pg_tokens=all" in sampled.companion and "--set=actor.median_plans=false" in sampled.companion
+    assert "--set=reward.imitation=0.0" in sampled.argv and not any("reward." in a for a in sampled.companion)
+    assert "--set=rl.counterfactual=0" in by_name["rlft/sequence_s0_r0"].argv
     closed = by_name["eval/closed/sft_s0"].argv
     assert closed[closed.index("--num-scenes") + 1] == "500" and "--replan-every" not in closed
     assert "--agents" not in closed and "--agents" in by_name["eval/closed_idm/rlft_closed_loop_s1_r2"].argv

@@ -10,7 +10,7 @@ import sim.env  # noqa: F401  (registers the env)
 from magnified.config import load_config
 from tests.fixtures import lead_braking_scene, scene_offroad_at, scene_with_overlap_at, straight_road_scene
 
-CFG = load_config()
+CFG = load_config(None, ["reward.imitation=0.0"])  # the safety terms alone (the imitation term's test is below)
 
 
 def _straight_plan(speed: float) -> np.ndarray:
@@ -76,7 +76,7 @@ def test_reward_is_the_rl_reward_with_its_scale_and_terms():
     env.reset(seed=0)
     _, reward, _, _, info = env.step(_straight_plan(10.0))
     assert info["overlap"] > 0 and reward == 0.0
-    comfort = load_config(None, ["reward.comfort=0.1"])
+    comfort = load_config(None, ["reward.comfort=0.1", "reward.imitation=0.0"])
     env = gym.make("magnified/LogReplay-v0", scenes=[straight_road_scene()], config=comfort)
     env.reset(seed=0)
     _, reward, _, _, info = env.step(_straight_plan(25.0))  # a jump from 10 m/s to 25 m/s: jerk

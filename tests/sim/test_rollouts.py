@@ -23,7 +23,8 @@ STRAIGHT = np.stack([np.arange(1, 17) * 5.0, np.zeros(16)], axis=1)  # 10 m/s al
 
 @pytest.fixture
 def planner():
-    cfg = load_config(None, ["actor.mode=closed_loop", "actor.replan_every=10", "rl.gamma_replan=0.5"])
+    cfg = load_config(None, ["actor.mode=closed_loop", "actor.replan_every=10", "rl.gamma_replan=0.5",
+                             "reward.imitation=0.0"])
     tok = build_tokenizer(cfg.tokenizer)
     return ModelPlanner(ScriptedPolicy(tok, encode_plan(STRAIGHT)), tok, cfg)
 
@@ -155,6 +156,15 @@ def test_replan_every_must_fall_between_waypoints(planner):
     with pytest.raises(ConfigError, match="multiple"):
         collect_closed_loop_rollouts(planner, Reward(cfg.reward), [straight_road_scene()], samples_per_scene=1,
                                      run="r", actor_id="a", policy_version=0, seed=0, cfg=cfg)
+
+
+def test_closed_loop_leaves_the_open_loop_median_plans_out(planner):
+    cfg = load_config(None, ["actor.mode=closed_loop", "actor.replan_every=10", "rl.counterfactual=3",
+                             "actor.median_plans=true", "actor.samples_per_scene=2"])
+    rollouts = collect(ModelPlanner(planner.policy, planner.tokenizer, cfg), Reward(cfg.reward),
+                       [straight_road_scene()], cfg, run="r", actor_id="a0", policy_version=0, seed=1)
+    assert len(rollouts) == 2 * 8 and {r.mode for r in rollouts} == {"closed_loop"}
+    assert all(r.decoding == "" for r in rollouts), "every closed-loop rollout is a sampled plan"
 
 
 def test_highway_closed_loop_drives_live_episodes_against_their_traffic():

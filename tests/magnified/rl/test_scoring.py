@@ -16,7 +16,7 @@ from tests.magnified.policy.test_planner import ScriptedPolicy
 
 @pytest.mark.parametrize("speed", [10.0, 4.0])
 def test_the_progress_term_pays_the_route_arc_length_each_waypoint_gains(speed):
-    cfg = load_config(None, ["reward.progress=0.1"])
+    cfg = load_config(None, ["reward.progress=0.1", "reward.imitation=0.0"])
     tok = build_tokenizer(cfg.tokenizer)
     plan = np.stack([np.arange(1, 17) * speed / 2, np.zeros(16)], axis=1)  # along the logged lane at `speed`
     planner = ModelPlanner(ScriptedPolicy(tok, encode_plan(plan)), tok, cfg)
@@ -77,7 +77,7 @@ def test_median_plans_follow_the_samples_with_their_alternatives_and_train_outsi
     g = batch.group.tolist()
     assert g[0] == g[1] != g[3] == g[4] and len(set(g)) == 4  # each median plan is a group of its own
     assert len(collect_rollouts(planner, Reward(cfg.reward), scenes, **kw)) == 4  # off by default
-    plain = load_config()
+    plain = load_config(None, ["rl.counterfactual=0"])
     with pytest.raises(ConfigError, match="rl.counterfactual"):
         collect_rollouts(ModelPlanner(planner.policy, tok, plain), Reward(plain.reward), scenes, median_plans=True,
                          **kw)
@@ -90,7 +90,7 @@ def test_median_plans_can_leave_the_imitation_term_out_of_their_alternatives():
     kw = dict(samples_per_scene=1, run="r", actor_id="a", policy_version=0, seed=0, median_plans=True)
     priced = {}
     for name, flags in (("on", ["reward.imitation=0.2"]), ("off", ["reward.imitation=0.2", "actor.median_imitation=false"]),
-                        ("no term", [])):
+                        ("no term", ["reward.imitation=0.0"])):
         cfg = load_config(None, ["rl.counterfactual=3", *flags])
         tok = build_tokenizer(cfg.tokenizer)
         planner = ModelPlanner(TwoMindedPolicy(tok, encode_plan(slow), encode_plan(slow)), tok, cfg)
