@@ -7,7 +7,7 @@ bash scripts/setup.sh
 . .venv/bin/activate
 export PYTHONHASHSEED=0 MPLBACKEND=Agg SDL_VIDEODRIVER=dummy OMP_NUM_THREADS=${OMP_NUM_THREADS:-2}
 set +e
-python -m pytest -q -p no:cacheprovider --timeout=900 "$@"
+python -m pytest -q -p no:cacheprovider --timeout=900 --durations=15 "$@"
 rc=$?
 set -e
 if [ "$rc" -eq 5 ]; then echo "pytest collected no tests"; fi

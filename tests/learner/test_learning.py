@@ -122,21 +122,26 @@ def test_the_default_estimators_controls_end_above_it(setup, tmp_path_factory, c
     assert after > learned + 0.1 * setup[-1]
 
 
+def assert_learns_and_the_control_does_not(before: float, learned: float, shuffled: float) -> None:
+    """The learning run lowers the sampled overlap cost by a quarter; its shuffled-reward control ends at most a
+    fifth lower and at least a fifth of the initial cost above the learning run. The control drifts, and how far
+    depends on the CPU kind the weights were computed on (the counterfactual's: above -5 % on one, -13 % on
+    another, where the learning run fell 49 %)."""
+    assert learned < 0.75 * before
+    assert shuffled > 0.8 * before and shuffled > learned + 0.2 * before
+
+
 def test_the_group_baseline_learns_and_its_shuffled_control_does_not(setup, tmp_path_factory):
-    before = setup[-1]
     _, _, learned = serial_rlft(setup, tmp_path_factory, "rl.baseline=group")
     _, _, shuffled = serial_rlft(setup, tmp_path_factory, "rl.baseline=group", "reward.shuffle=true")
-    assert learned < 0.75 * before
-    assert shuffled > 0.95 * before
+    assert_learns_and_the_control_does_not(setup[-1], learned, shuffled)
 
 
 def test_the_counterfactual_term_learns_and_its_shuffled_control_does_not(setup, tmp_path_factory):
-    before = setup[-1]
     _, _, learned = serial_rlft(setup, tmp_path_factory, "rl.baseline=group", "rl.counterfactual=1")
     _, _, shuffled = serial_rlft(setup, tmp_path_factory, "rl.baseline=group", "rl.counterfactual=1",
                                  "reward.shuffle=true")
-    assert learned < 0.75 * before
-    assert shuffled > 0.95 * before
+    assert_learns_and_the_control_does_not(setup[-1], learned, shuffled)
 
 
 @pytest.mark.parametrize("counterfactual", ["rl.counterfactual=0", "rl.counterfactual=1"])

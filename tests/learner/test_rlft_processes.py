@@ -49,7 +49,9 @@ def test_median_plans_cross_the_wire_from_both_actors(tiny_run, tmp_path):
     root, init = tiny_run
     port, out = free_port(), tmp_path / "median"
     both = ("--set", "rl.counterfactual=3", "--set", "actor.median_plans=true")
-    learner = start_learner(root, init, out, port, 3, "--set", "rl.min_actors=2", *both)
+    # 10 steps, as above: the first actor's rollouts queue up while the learner waits for the second, and on a
+    # fast machine they alone filled 3 steps
+    learner = start_learner(root, init, out, port, 10, "--set", "rl.min_actors=2", *both)
     actors = start_actors(root, port, 2, *both)
     try:
         log = finish(learner, 240)
