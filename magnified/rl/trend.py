@@ -1,11 +1,15 @@
 """Did a run lower the cost of its own samples? Sampled cost by policy version, read from a run's MCAP archive.
 
-`python -m magnified.rl.trend RUN` splits the archived rollouts into equal-width bins of policy version and
-compares the last bin with the first: the overlap and off-road rates and the mean return of the plans the
-policy sampled on its own training scenes. The plans of one scene's group are not independent, so each
-group (the K plans sampled for one scene, `group_id`) is one unit: its mean cost. The comparison is a
-Welch t-test on the units' means with its 95 % interval (scipy.stats.ttest_ind); the scenes of two bins
-differ, so this is not a paired test, and its intervals are wider than `sim.compare`'s.
+`python -m magnified.rl.trend RUN` reads the overlap and off-road rates and the mean return of the plans the
+policy sampled on its own training scenes, by the policy version that sampled them. The plans of one scene's
+group are not independent, so each group (the K plans sampled for one scene, `group_id`) is one unit: its mean
+cost. Two tests, both with 95 % intervals:
+- the fit: a least-squares line of the units' costs on their policy version, over every unit
+  (scipy.stats.linregress); its change from the first version to the last, and the slope's two-sided p. It uses
+  every unit, so it has more power than the bins when the cost moves steadily.
+- the bins: the units split into equal-width bins of policy version, the last bin against the first, by a
+  Welch t-test on the units' means (scipy.stats.ttest_ind).
+The scenes of two versions differ, so neither test is paired, and their intervals are wider than `sim.compare`'s.
 """
 from __future__ import annotations
 
@@ -53,9 +57,22 @@ def units(rollouts, decoding: str = "") -> dict[str, np.ndarray]:
     return {"version": rows[:, 0], "overlap_rate": rows[:, 1], "offroad_rate": rows[:, 2], "return": rows[:, 3]}
 
 
+def fit(version: np.ndarray, values: np.ndarray) -> Shift:
+    """The least-squares line of values on version: its fitted values at the first and the last version, their
+    difference with a 95 % interval (the slope's, times the version span) and the slope's two-sided p."""
+    lo, hi = float(version.min()), float(version.max())
+    if np.ptp(values) == 0:  # every unit the same: no change, and the slope's error is undefined
+        return Shift(float(values[0]), float(values[0]), 0.0, (0.0, 0.0), 1.0)
+    res = stats.linregress(version, values)
+    half = stats.t.ppf(0.975, len(values) - 2) * res.stderr * (hi - lo)
+    change = res.slope * (hi - lo)
+    return Shift(float(res.intercept + res.slope * lo), float(res.intercept + res.slope * hi), float(change),
+                 (float(change - half), float(change + half)), float(res.pvalue))
+
+
 def trend(rollouts, bins: int = 5, decoding: str = "") -> dict:
-    """Per-bin means and the last bin against the first (see the module docstring), of the plans decoded as
-    `decoding` (see units)."""
+    """Per-bin means, the last bin against the first, and the fit over every version (see the module
+    docstring), of the plans decoded as `decoding` (see units)."""
     u = units(list(rollouts), decoding)
     if len(u["version"]) == 0:
         raise ValueError(f"the archive holds no {'median' if decoding else 'sampled'} plans")
@@ -68,6 +85,7 @@ def trend(rollouts, bins: int = 5, decoding: str = "") -> dict:
         table.append({"versions": [float(edges[b]), float(edges[b + 1])], "units": int(sel.sum()),
                       **{m: float(u[m][sel].mean()) if sel.any() else float("nan") for m in METRICS}})
     first, last = index == 0, index == bins - 1
+    fits = {m: fit(u["version"], u[m]) for m in METRICS} if len(u["version"]) >= 3 and hi > lo else {}
     shifts = {}
     if first.sum() >= 2 and last.sum() >= 2 and hi > lo:
         for m in METRICS:
@@ -79,17 +97,21 @@ def trend(rollouts, bins: int = 5, decoding: str = "") -> dict:
             ci = res.confidence_interval(0.95)
             shifts[m] = Shift(float(a.mean()), float(b.mean()), float(b.mean() - a.mean()),
                               (float(ci.low), float(ci.high)), float(res.pvalue))
-    return {"units": int(len(u["version"])), "versions": [lo, hi], "bins": table, "last_vs_first": shifts}
+    return {"units": int(len(u["version"])), "versions": [lo, hi], "bins": table, "last_vs_first": shifts,
+            "fit": fits}
+
+
+TESTS = ("last_vs_first", "fit")
 
 
 def to_json(t: dict) -> dict:
-    return {**t, "last_vs_first": {m: {**asdict(s), "relative_change": s.relative_change}
-                                   for m, s in t["last_vs_first"].items()}}
+    return {**t, **{k: {m: {**asdict(s), "relative_change": s.relative_change} for m, s in t[k].items()}
+                    for k in TESTS}}
 
 
 def from_json(d: dict) -> dict:
-    return {**d, "last_vs_first": {m: Shift(v["first"], v["last"], v["difference"], tuple(v["ci"]), v["p"])
-                                   for m, v in d["last_vs_first"].items()}}
+    return {**d, **{k: {m: Shift(v["first"], v["last"], v["difference"], tuple(v["ci"]), v["p"])
+                        for m, v in d[k].items()} for k in TESTS}}
 
 
 def run_trend(run_dir: str | Path, bins: int = 5) -> dict | None:
@@ -101,7 +123,7 @@ def run_trend(run_dir: str | Path, bins: int = 5) -> dict | None:
     cache = run_dir / "trend.json"
     if cache.exists() and cache.stat().st_mtime >= max(f.stat().st_mtime for f in files):
         d = json.loads(cache.read_text())
-        if len(d.get("bins", [])) == bins:
+        if len(d.get("bins", [])) == bins and all(k in d for k in TESTS):
             return from_json(d)
     try:
         t = trend(iter_archive(run_dir / "rollouts"), bins)
@@ -111,16 +133,17 @@ def run_trend(run_dir: str | Path, bins: int = 5) -> dict | None:
     return t
 
 
-TREND_PREFACE = ("From each run's MCAP archive (`python -m magnified.rl.trend RUN`): the plans sampled by the last "
-                 "fifth of the policy versions against those of the first fifth, on the run's own training scenes; "
-                 "each scene's group of plans is one unit, Welch t-test (unpaired: the two fifths saw different scenes).")
+TREND_PREFACE = ("From each run's MCAP archive (`python -m magnified.rl.trend RUN`): the cost of the plans the policy "
+                 "sampled on the run's own training scenes, from its first policy version to its last, by a "
+                 "least-squares line over every version; each scene's group of plans is one unit (unpaired: the "
+                 "versions saw different scenes).")
 
 
 def trend_line(label: str, t: dict) -> str:
-    """One report line: each metric's last bin against its first, with the interval and p."""
+    """One report line: each metric's fitted change from the first version to the last, with the interval and p."""
     names = {"overlap_rate": "overlap rate", "offroad_rate": "off-road rate", "return": "mean return"}
     parts = [f"{names[m]} {s.first:.3f} → {s.last:.3f} ({s.difference:+.3f}, 95 % CI [{s.ci[0]:+.3f}, "
-             f"{s.ci[1]:+.3f}]; p = {s.p:.2g})" for m, s in t["last_vs_first"].items()]
+             f"{s.ci[1]:+.3f}]; p = {s.p:.2g})" for m, s in t["fit"].items()]
     lo, hi = t["versions"]
     return (f"- {label}, {t['units']:,} groups of plans, versions {lo:.0f}..{hi:.0f}: "
             + ("; ".join(parts) if parts else "too few versions to compare"))
@@ -136,11 +159,14 @@ def format_trend(t: dict, source: str, what: str = "sampled plans") -> str:
     if not t["last_vs_first"]:
         lines.append("too few groups or versions to compare the last bin with the first")
         return "\n".join(lines)
-    lines.append("last bin against the first (Welch t on group means; the scenes differ, not paired):")
-    for m, s in t["last_vs_first"].items():
-        rel = f" ({100 * s.relative_change:+.1f} %)" if np.isfinite(s.relative_change) else ""
-        lines.append(f"  {m:12} {s.first:.3f} -> {s.last:.3f}: {s.difference:+.3f}, 95 % CI "
-                     f"[{s.ci[0]:+.3f}, {s.ci[1]:+.3f}]{rel}, p = {s.p:.2g}")
+    for key, heading in (("last_vs_first", "last bin against the first (Welch t on group means; the scenes differ, "
+                                             "not paired):"),
+                         ("fit", "least-squares line over every version, first version to last (the slope's p):")):
+        lines.append(heading)
+        for m, s in t[key].items():
+            rel = f" ({100 * s.relative_change:+.1f} %)" if np.isfinite(s.relative_change) else ""
+            lines.append(f"  {m:12} {s.first:.3f} -> {s.last:.3f}: {s.difference:+.3f}, 95 % CI "
+                         f"[{s.ci[0]:+.3f}, {s.ci[1]:+.3f}]{rel}, p = {s.p:.2g}")
     return "\n".join(lines)
 
 

@@ -39,12 +39,31 @@ def test_last_bin_against_the_first_matches_welch_on_group_means(tmp_path):
     assert (off.difference, off.p) == (0.0, 1.0), "no unit ever off road: no change, p = 1"
 
 
+def test_the_fit_is_the_least_squares_line_over_every_version_and_sees_a_steady_fall_the_bins_miss(tmp_path):
+    rng = np.random.default_rng(1)
+    versions = np.repeat(np.arange(50), 8)  # 8 groups at each of 50 versions, overlap falling 0.5 -> 0.1
+    hits = rng.random(len(versions)) < 0.5 - 0.4 * versions / 49
+    rollouts = [plan(int(v), g, bool(h), reward=-float(h)) for g, (v, h) in enumerate(zip(versions, hits))]
+    t = trend(iter_archive(archive(tmp_path, rollouts)), bins=5)
+    f = t["fit"]["overlap_rate"]
+    want = stats.linregress(versions, hits.astype(float))
+    assert f.difference == pytest.approx(want.slope * 49) and f.p == pytest.approx(want.pvalue)
+    assert f.first == pytest.approx(want.intercept) and f.last == pytest.approx(want.intercept + 49 * want.slope)
+    half = stats.t.ppf(0.975, len(hits) - 2) * want.stderr * 49
+    assert f.ci == pytest.approx((want.slope * 49 - half, want.slope * 49 + half))
+    assert f.p < 0.05 and f.ci[1] < 0, "a fall of four fifths of the rate over 400 groups is seen"
+    assert t["fit"]["return"].difference == pytest.approx(-f.difference)
+    assert t["fit"]["offroad_rate"].p == 1.0, "never off road: no change"
+    assert t["last_vs_first"]["overlap_rate"].p > f.p, "the bins use two fifths of the groups"
+
+
 def test_the_command_prints_the_table_and_refuses_an_empty_archive(tmp_path):
     path = archive(tmp_path / "run", [plan(v, g, g % 2 == 0) for v in range(4) for g in range(4)])
     out = subprocess.run([sys.executable, "-m", "magnified.rl.trend", str(path.parent), "--bins", "2"],
                          capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     assert "16 groups of plans, versions 0..3" in out.stdout and "overlap_rate 0.500 -> 0.500" in out.stdout
+    assert "least-squares line over every version" in out.stdout
     (tmp_path / "empty").mkdir()
     out = subprocess.run([sys.executable, "-m", "magnified.rl.trend", str(tmp_path / "empty")],
                          capture_output=True, text=True, cwd=ROOT)
