@@ -5,6 +5,8 @@ import argparse
 import dataclasses
 import json
 import math
+import operator
+import re
 import sys
 from pathlib import Path
 
@@ -146,16 +148,38 @@ def paired_lines(base: Path, other: Path) -> tuple[list[dict], list[dict], tuple
     return _pair(base, other, *sides)
 
 
-def compare_dirs(base: Path, other: Path, seed: int = 0, resamples: int = MIN_RESAMPLES) -> Comparison:
-    """OTHER against BASE, paired scene by scene; raises CompareError on bad input."""
-    b_lines, o_lines, paired_by = paired_lines(base, other)
-    return compare_lines(str(base), str(other), b_lines, o_lines, paired_by, seed, resamples)
+WHERE = re.compile(r"^(open_loop|closed_loop)\.(\w+)\s*(<=|>=|<|>)\s*([-+0-9.eE]+)$")
+OPERATORS = {"<=": operator.le, ">=": operator.ge, "<": operator.lt, ">": operator.gt}
 
 
-def compare_pooled(pairs: list[tuple[Path, Path]], seed: int = 0, resamples: int = MIN_RESAMPLES) -> Comparison:
+def where_base(b_lines: list[dict], o_lines: list[dict], where: str) -> tuple[list[dict], list[dict]]:
+    """The pairs whose BASE line meets `where`, "SECTION.METRIC OP VALUE" (e.g. closed_loop.route_progress<=2):
+    a subgroup chosen by the baseline's outcome alone, so OTHER's results do not choose its scenes. A pair
+    whose BASE metric is missing or invalid is left out."""
+    m = WHERE.match(where.strip())
+    if m is None:
+        raise CompareError(f"--where wants SECTION.METRIC OP VALUE with SECTION open_loop or closed_loop and OP one "
+                           f"of <= >= < > (e.g. closed_loop.route_progress<=2), not {where!r}")
+    section, key, op, value = m.group(1), m.group(2), OPERATORS[m.group(3)], float(m.group(4))
+    values, valid = _column(b_lines, section, key)
+    keep = [i for i in range(len(b_lines)) if valid[i] and op(values[i], value)]
+    if not keep:
+        raise CompareError(f"no scene's BASE {section}.{key} meets {where!r}, --where")
+    return [b_lines[i] for i in keep], [o_lines[i] for i in keep]
+
+
+def compare_dirs(base: Path, other: Path, seed: int = 0, resamples: int = MIN_RESAMPLES,
+                 where: str | None = None) -> Comparison:
+    """OTHER against BASE, paired scene by scene (only where BASE meets `where`, see where_base); raises
+    CompareError on bad input."""
+    return compare_pooled([(base, other)], seed, resamples, where)
+
+
+def compare_pooled(pairs: list[tuple[Path, Path]], seed: int = 0, resamples: int = MIN_RESAMPLES,
+                   where: str | None = None) -> Comparison:
     """Several (BASE, OTHER) directory pairs pooled into one paired sample: e.g. one SFT against each of its
     RL seeds, every (scene, RL seed) a pair. The pairs share each base scene, so read the p-values as a
-    summary over seeds, not as independent scenes."""
+    summary over seeds, not as independent scenes. `where`: only the pairs whose BASE meets it (where_base)."""
     if not pairs:
         raise CompareError("no directory pairs to pool, compare_pooled")
     b_all, o_all, paired_by = [], [], ()
@@ -163,8 +187,15 @@ def compare_pooled(pairs: list[tuple[Path, Path]], seed: int = 0, resamples: int
         b, o, paired_by = paired_lines(base, other)
         b_all += b
         o_all += o
+    if where is not None:
+        b_all, o_all = where_base(b_all, o_all, where)
     names = lambda i: "+".join(sorted({str(p[i]) for p in pairs}))  # noqa: E731
-    return compare_lines(names(0), names(1), b_all, o_all, paired_by, seed, resamples)
+    return compare_lines(names(0) + where_label(where), names(1), b_all, o_all, paired_by, seed, resamples)
+
+
+def where_label(where: str | None) -> str:
+    """The suffix of BASE's name in a comparison restricted by `where` ("" without one)."""
+    return f" (only the scenes where its {where.strip()})" if where is not None else ""
 
 
 def compare_lines(base: str, other: str, b_lines: list[dict], o_lines: list[dict], paired_by: tuple[str, ...],
@@ -281,17 +312,23 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--by-kind", action="store_true",
                    help="also tabulate the open-loop rates' fixed and broken scenes and the route progress by "
                         "scenario kind (synthetic scenes: syn-<kind>-s<seed>-<index>)")
+    p.add_argument("--where", default=None, metavar="SECTION.METRIC<=VALUE",
+                   help="compare only the scenes where BASE's metric meets the condition (OP one of <= >= < >), "
+                        "e.g. closed_loop.route_progress<=2; the subgroup is chosen by BASE alone (default --out: "
+                        "OTHER/where)")
     add_debug_flag(p)
     return p.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    out = args.out if args.out is not None else args.other
+    out = args.out if args.out is not None else args.other / "where" if args.where else args.other
     try:
         b_lines, o_lines, paired_by = paired_lines(args.base, args.other)
-        comparison = compare_lines(str(args.base), str(args.other), b_lines, o_lines, paired_by, args.seed,
-                                   args.resamples)
+        if args.where is not None:
+            b_lines, o_lines = where_base(b_lines, o_lines, args.where)
+        comparison = compare_lines(str(args.base) + where_label(args.where), str(args.other), b_lines, o_lines,
+                                   paired_by, args.seed, args.resamples)
         extra = "\n" + by_kind_markdown(b_lines, o_lines) if args.by_kind else ""
         write_outputs(comparison, out, extra)
     except (CompareError, OSError) as e:

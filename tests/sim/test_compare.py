@@ -239,3 +239,32 @@ def test_closed_loop_parse_failures_are_a_share_per_drive_compared_as_a_mean(tmp
     assert "parse_failure_rate" not in c.rates["closed_loop"] and "parse_failure_rate" in c.rates["open_loop"]
     m = c.continuous["closed_loop"]["parse_failure_rate"]
     assert m.difference == pytest.approx(0.125 * 14 / 40)
+
+
+def test_where_keeps_the_scenes_chosen_by_the_base_alone(tmp_path, capsys):
+    """--where restricts both sides to the scenes where BASE's metric meets the condition: OTHER's own values
+    never choose a scene, and a scene whose BASE metric is invalid is left out."""
+    n = 120
+    def line(i, overlap, progress):
+        return scene_line(i, metric_record(overlap), metric_record(overlap, route_progress=progress))
+    # BASE overshoots (progress 3) and overlaps in scenes 100-119; OTHER fixes those and drives 1.0 everywhere,
+    # and in scenes 0-9 OTHER's own progress is 3 (it must not move them out of the subgroup).
+    base = write_eval(tmp_path / "sft", [line(i, i >= 100, None if i == 50 else 3.0 if i >= 100 else 1.0)
+                                         for i in range(n)])
+    other = write_eval(tmp_path / "rlft", [line(i, 0, 3.0 if i < 10 else 1.0) for i in range(n)])
+    low = compare.compare_dirs(base, other, where="closed_loop.route_progress<=2")
+    high = compare.compare_dirs(base, other, where="closed_loop.route_progress > 2")
+    assert (low.num_scenes, high.num_scenes) == (99, 20), "scene 50's BASE progress is invalid: in neither"
+    assert low.rates["closed_loop"]["overlap_rate"].fixed == 0 and high.rates["closed_loop"]["overlap_rate"].fixed == 20
+    assert low.continuous["closed_loop"]["route_progress"].difference == pytest.approx(20 / 99)
+    assert "only the scenes where its closed_loop.route_progress<=2" in low.base
+    pooled = compare.compare_pooled([(base, other), (base, other)], where="closed_loop.route_progress>2")
+    assert pooled.num_scenes == 40 and pooled.rates["closed_loop"]["overlap_rate"].fixed == 40
+    assert compare.main([str(base), str(other), "--where", "closed_loop.route_progress>2"]) == 0
+    assert json.loads((other / "where" / "compare.json").read_text())["num_scenes"] == 20
+    assert not (other / "compare.json").exists(), "a subgroup does not overwrite the whole comparison"
+    capsys.readouterr()
+    for bad in ("route_progress<=2", "closed_loop.route_progress==2", "closed_loop.route_progress>99"):
+        assert compare.main([str(base), str(other), "--where", bad]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and "--where" in err and len(err.strip().splitlines()) == 1
