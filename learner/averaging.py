@@ -12,7 +12,8 @@ class WeightAverage:
 
     SFT: with a high, slowly decaying learning rate the raw iterate is noisy; its average writes well-formed plans
     far more reliably. RLFT: the raw iterate carries each batch's gradient noise; the average is what checkpoints
-    save, while the actors sample from the raw weights (docs/notebook.md, "Weight averaging", for what it did).
+    save, while the actors sample from the raw weights, or from the average with rl.sample_average (docs/notebook.md,
+    "Weight averaging", for what each did).
     The decay ramps up as (1 + step) / (10 + step) so the first steps are not dominated by the initialisation.
     """
 

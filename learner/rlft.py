@@ -129,8 +129,13 @@ class RLFTWorker:
     def step(self) -> int:
         return self.learner.step_count
 
+    @property
+    def sampling_policy(self) -> torch.nn.Module:
+        """What the actors sample: the raw weights the optimizer steps, or their average (rl.sample_average)."""
+        return self.average.model if self.average is not None and self.cfg.rl.sample_average else self.learner.policy
+
     def weights(self) -> bytes:
-        return pack_weights(self.learner.policy, self.tokenizer, self.cfg, self.version)
+        return pack_weights(self.sampling_policy, self.tokenizer, self.cfg, self.version)
 
     def save(self) -> Path:
         path = checkpoint_dir(self.out, self.step)

@@ -31,7 +31,7 @@ class SerialEndpoint:
     def __init__(self, worker, dataset) -> None:
         self.worker, self.dataset = worker, dataset
         self.cfg = worker.cfg
-        self.planner = ModelPlanner(worker.learner.policy, worker.tokenizer, worker.cfg)
+        self.planner = ModelPlanner(worker.sampling_policy, worker.tokenizer, worker.cfg)
         self.reward = Reward(worker.cfg.reward)
         self.selector = SceneSelector(np.arange(len(dataset)), worker.cfg.rl, np.random.default_rng(worker.cfg.actor.seed))
         self.version = -1

@@ -152,8 +152,7 @@ class RLConfig(Section):
     value_coef: float = _f(0.5, "value-loss coefficient c_v", ge=0)
     value_lr: float = _f(1e-3, "learning rate of the value head, constant from the first step; 0 = the policy's", ge=0)
     kl_estimator: str = _f("exact", "exact (full vocabulary) | k1 | k3", choices=("exact", "k1", "k3"))
-    temperature: float = _f(1.0, "sampling temperature of the actors; the learner's log-probs, KL and importance "
-                                 "weights use it too", gt=0)
+    temperature: float = _f(1.0, "sampling temperature of the actors and the learner's log-probs, KL and weights", gt=0)
     importance_clip: float = _f(0.0, "truncate importance weights pi/mu at this value; 0 disables them", ge=0)
     baseline: str = _f("value", "advantage baseline: value (the learned V(s_t), the paper's) | group (leave-one-out "
                                 "over the plans of one scene, per waypoint) | group_value (group, and V(s_t) for a plan "
@@ -161,17 +160,15 @@ class RLConfig(Section):
     advantage_norm: str = _f("batch", "advantage normalisation: batch (whiten over the batch's tokens, the paper's) | "
                                       "none | group (divide by each group's std; needs baseline = group)",
                              choices=("batch", "none", "group"))
-    freeze: str = _f("none", "train only the decoder and the value head: none | vision (the ViT is fixed) | encoder "
-                             "(the ViT, the prompt encoder and the token table); the reference shares that pass",
-                     choices=("none", "vision", "encoder"))
+    freeze: str = _f("none", "train only the decoder and the value head: none | vision (the ViT is fixed) | encoder (the "
+                             "ViT, prompt encoder, token table); the reference shares that pass", choices=("none", "vision", "encoder"))
     pg_tokens: str = _f("all", "tokens the sampled policy gradient acts on: all | integers (not those that start a "
                                "number's fraction, \".13\") | none (rl.counterfactual's term alone); the KL covers "
                                "every token", choices=("all", "integers", "none"))
     counterfactual: float = _f(0.0, "weight of the expected gradient over each waypoint's integer values near the "
                                     "sampled one, priced by the actors (magnified.rl.alternatives); 0 = off", ge=0)
     counterfactual_radius: float = _f(4.0, "rl.counterfactual: the alternatives' reach [m] from the sampled value", gt=0)
-    counterfactual_axes: str = _f("xy", "rl.counterfactual: the integer tokens priced: xy | y (lateral moves only, "
-                                        "at the plan's own speed)", choices=("xy", "y"))
+    counterfactual_axes: str = _f("xy", "rl.counterfactual: integer tokens priced: xy | y (lateral, at the plan's speed)", choices=("xy", "y"))
     scene_selection: str = _f("uniform", "scenes the actors sample: uniform | informative (mostly scenes whose "
                                          "sampled plans differ in cost, screened as they are sampled; "
                                          "magnified.rl.selection)", choices=("uniform", "informative"))
@@ -187,7 +184,8 @@ class RLConfig(Section):
     max_policy_lag: int = _f(4, "drop rollouts more than this many versions old", ge=0)
     sync_every: int = _f(1, "publish weights every N steps", ge=1)
     ckpt_every: int = _f(40, "steps between checkpoints", ge=1)
-    ema_decay: float = _f(0.0, "moving average of the weights checkpoints save (actors sample the raw ones); 0 = off", ge=0, lt=1)
+    ema_decay: float = _f(0.0, "moving average of the weights checkpoints save; 0 = off", ge=0, lt=1)
+    sample_average: bool = _f(False, "the actors sample the weight average (rl.ema_decay > 0), not the raw weights")
     queue_size: int = _f(256, "bounded intake queue [rollouts]", ge=1)
     min_actors: int = _f(1, "live actors the learner waits for before its first step", ge=0)
     seed: int = _f(0, "learner seed", ge=0)
@@ -196,8 +194,10 @@ class RLConfig(Section):
                          "The serial learner uses all cores", ge=0)
 
     def check(self) -> None:
-        if self.advantage_norm == "group" and self.baseline != "group":
-            raise ConfigError("rl.advantage_norm = group needs rl.baseline = group")
+        for bad, why in ((self.advantage_norm == "group" and self.baseline != "group", "rl.advantage_norm = group needs rl.baseline = group"),
+                         (self.sample_average and self.ema_decay == 0, "rl.sample_average needs rl.ema_decay > 0")):
+            if bad:
+                raise ConfigError(why)
 
 
 @dataclass(frozen=True)

@@ -115,3 +115,34 @@ def test_serial_rlft_saves_the_weight_average_and_resumes_from_the_raw_weights(t
     full = [r.output_ids.tolist() for r in iter_archive(tmp_path / "full" / "rollouts")]
     split = [r.output_ids.tolist() for r in iter_archive(tmp_path / "split" / "rollouts")]
     assert split == full, "the actors sampled the raw weights after the resume too"
+
+
+def test_serial_rlft_samples_the_weight_average_with_sample_average(tiny_run, tmp_path):
+    """rl.sample_average: the rollouts of policy version v are sampled from the average the step-v checkpoint
+    saves (model.safetensors), not from its raw weights: the recorded log-probs are the average's."""
+    import torch
+
+    from magnified.io.checkpoint import load_train_weights
+    from magnified.policy.loading import load_checkpoint
+    from magnified.rl.batch import rollouts_to_batch
+    from magnified.rl.loss import token_logprobs
+
+    root, init = tiny_run
+    serial(root, init, tmp_path / "avg", 2, "--set", "rl.ema_decay=0.5", "--set", "rl.sample_average=true",
+           "--set", "rl.ckpt_every=1", "--set", "rl.lr_peak=3e-3")
+    ck = tmp_path / "avg" / "checkpoints" / "step_0000001"
+    rollouts = [r for r in iter_archive(tmp_path / "avg" / "rollouts") if r.policy_version == 1]
+    assert rollouts, "the second step's rollouts were sampled by version 1"
+    loaded = load_checkpoint(ck)
+    batch = rollouts_to_batch(rollouts, loaded.tokenizer.pad_id)
+    gaps = {}
+    for name in ("average", "raw"):
+        policy = loaded.policy
+        if name == "raw":
+            assert load_train_weights(ck, policy)
+        policy.eval()
+        with torch.no_grad():
+            logits = policy(batch.images, batch.prompt_ids, batch.prompt_mask, batch.actions).logits
+        lp, _ = token_logprobs(logits, batch.actions, loaded.cfg.rl.temperature)
+        gaps[name] = (lp - batch.behaviour_logprobs).abs()[batch.mask].max().item()
+    assert gaps["average"] < 1e-3 < gaps["raw"], gaps
