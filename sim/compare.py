@@ -18,7 +18,13 @@ from sim.eval.paired import (MEAN_METHOD, MIN_RESAMPLES, RATE_METHOD, MeanCompar
 from magnified.errors import MagnifiedError, add_debug_flag, run_command
 
 RATE_KEYS = ("overlap_rate", "offroad_rate", "parse_failure_rate", "kinematic_infeasibility_rate")  # 0/1 per scene
-CONTINUOUS_KEYS = ("ade_3s", "ade_5s", "ade_8s", "fde_3s", "fde_5s", "fde_8s", "overlap_count", "route_progress")
+CONTINUOUS_KEYS = ("ade_3s", "ade_5s", "ade_8s", "fde_3s", "fde_5s", "fde_8s", "overlap_count", "route_progress",
+                   "route_progress_capped")
+# means computed here from a per-scene metric: key -> (that metric, the function of its values).
+# route_progress_capped: route progress clipped to [0, 1], so distance past where the logged ego ended earns nothing;
+# nuPlan's ego_expert_progress_along_route_ratio clips its ratio so (the log's progress floored at 10 m there; here a
+# scene whose log moves 1 m or less has no route progress)
+DERIVED_KEYS = {"route_progress_capped": ("route_progress", lambda v: np.clip(v, 0.0, 1.0))}
 SAMPLE_KEYS = ("overlap_rate", "offroad_rate", "ade_8s", "overlap_count")  # per-scene means over K sampled plans
 SECTIONS = ("open_loop", "closed_loop")  # the per-scene metric records
 # closed loop: parse_failure_rate is the share of a drive's plans that failed to parse, a mean, not a 0/1 rate
@@ -120,7 +126,9 @@ def _pair(base_dir: Path, other_dir: Path, base: dict, other: dict) -> tuple[lis
 
 
 def _column(lines: list[dict], section: str, key: str) -> tuple[np.ndarray, np.ndarray]:
-    """(n,) float values of lines[i][section][key] and (n,) bool valid: present, not null, finite, `_valid` not False."""
+    """(n,) float values of lines[i][section][key] and (n,) bool valid: present, not null, finite, `_valid` not False.
+    A DERIVED_KEYS key reads its source metric and maps the values."""
+    key, derive = DERIVED_KEYS.get(key, (key, None))
     values, valid = np.zeros(len(lines)), np.zeros(len(lines), bool)
     for i, line in enumerate(lines):
         rec = line.get(section)
@@ -131,7 +139,7 @@ def _column(lines: list[dict], section: str, key: str) -> tuple[np.ndarray, np.n
         except (TypeError, ValueError):
             raise CompareError(f"{section}.{key} is not a number ({rec[key]!r}), scene {line['scenario_id']!r}") from None
         valid[i] = math.isfinite(values[i])
-    return values, valid
+    return (values if derive is None else derive(values)), valid
 
 
 def paired_lines(base: Path, other: Path) -> tuple[list[dict], list[dict], tuple[str, ...]]:

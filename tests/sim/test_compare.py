@@ -268,3 +268,17 @@ def test_where_keeps_the_scenes_chosen_by_the_base_alone(tmp_path, capsys):
         assert compare.main([str(base), str(other), "--where", bad]) == 2
         err = capsys.readouterr().err
         assert err.startswith("error: ") and "--where" in err and len(err.strip().splitlines()) == 1
+
+
+def test_capped_route_progress_counts_no_distance_past_the_log(tmp_path):
+    """route_progress_capped clips each scene's progress to [0, 1]: BASE driving 3x the log where OTHER drives 1x
+    lowers the mean progress by 2/3 per such scene and the capped progress by nothing; driving short still counts."""
+    def line(i, progress):
+        return scene_line(i, metric_record(0), metric_record(0, route_progress=progress))
+    base = write_eval(tmp_path / "sft", [line(i, 3.0 if i < 30 else 1.0) for i in range(60)])
+    other = write_eval(tmp_path / "rlft", [line(i, 1.0 if i < 30 else 0.5 if i < 36 else -0.2 if i < 40 else 1.0)
+                                           for i in range(60)])
+    m = compare.compare_dirs(base, other).continuous["closed_loop"]
+    assert m["route_progress"].difference == pytest.approx((30 * -2.0 + 6 * -0.5 + 4 * -1.2) / 60)
+    assert m["route_progress_capped"].base_mean == pytest.approx(1.0)
+    assert m["route_progress_capped"].difference == pytest.approx((6 * -0.5 + 4 * -1.0) / 60)
