@@ -20,7 +20,7 @@ SAMPLED = "sampled"
 # The sampled token-level policy gradient (REINFORCE with the leave-one-out baseline), as the default ran it before
 # the alternatives replaced it: the cells that study that gradient start from these.
 SAMPLED_GRADIENT = ("rl.counterfactual=0", "rl.pg_tokens=all", "actor.median_plans=false", "rl.alpha=0.7",
-                    "reward.imitation=0.0", "rl.ema_decay=0.0", "rl.lr_peak=8e-5")
+                    "reward.imitation=0.0", "rl.ema_decay=0.0", "rl.sample_average=false", "rl.lr_peak=8e-5")
 RLFT_VARIANTS: dict[str, tuple[str, ...]] = {
     "w_o=0": ("reward.w_o=0.0",),
     "w_o=0.25": ("reward.w_o=0.25",),

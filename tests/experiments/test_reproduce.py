@@ -230,6 +230,15 @@ def test_the_default_cell_is_the_configs_alpha():
     assert load_config().reward.w_o == 0.5 and load_config().reward.level == "token"
 
 
+@pytest.mark.parametrize("variant", sorted(grid.RLFT_VARIANTS))
+def test_every_rlft_cell_is_a_valid_config(variant):
+    """Each cell's overrides load on the default config (a cell that turns the weight average off must also stop
+    the actors sampling it)."""
+    from magnified.config import load_config
+
+    load_config(None, list(grid.RLFT_VARIANTS[variant]))
+
+
 def test_report_says_how_the_rlft_cells_ran(tmp_path):
     assert reproduce_report.rlft_mode(tmp_path) == ""
     (tmp_path / "rlft" / "w_o0_s0").mkdir(parents=True)
