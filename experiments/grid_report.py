@@ -240,7 +240,7 @@ def write_report(root: Path, seeds: list[int], rl_seeds: int = 1) -> Path:
             "intervals. The claim holds when overlap and off-road rates both fall with p < 0.05 (open loop) and "
             "ADE@8s's interval ends at or below +10 %; otherwise it is not shown. The pooled pairs share each scene "
             "across runs, so read p as a summary over runs.", ""] + (claims or ["- not evaluated yet"]) + [""]
-    trends = [trend_line(f"{rlft_label(v)}, seed {s}.{r}", t) for v in (DEFAULT_RLFT, SHUFFLED, NO_REWARD, CLOSED_LOOP)
+    trends = [trend_line(f"{rlft_label(v)}, SFT seed {s}, RL seed {r}", t) for v in (DEFAULT_RLFT, SHUFFLED, NO_REWARD, CLOSED_LOOP)
               for s in seeds for r in range(rl_seeds) if (t := run_trend(rlft_dir(root, v, s, r))) is not None]
     if trends:
         out += ["## Sampled cost on the training scenes, by policy version", "", TREND_PREFACE, ""] + trends + [""]

@@ -60,7 +60,7 @@ def test_grid_runs_real_commands_resumes_and_reports(tiny_scenes, tmp_path, caps
     assert "- RLFT vs SFT (pooled over 1 runs), open loop, 3 paired scenes:" in report
     assert (out / "compare" / "rlft_w_o=0.5_vs_sft_open" / "compare.json").exists()
     assert "## Sampled cost on the training scenes, by policy version" in report
-    assert any(x.startswith("- RLFT (w_o = 0.5") and ", seed 0.0, " in x and "groups of plans" in x
+    assert any(x.startswith("- RLFT (w_o = 0.5") and ", SFT seed 0, RL seed 0, " in x and "groups of plans" in x
                for x in report.splitlines()), "the RLFT run's sampled cost by version, read from its archive"
 
     assert reproduce.main(args) == 0
