@@ -272,7 +272,7 @@ def test_where_keeps_the_scenes_chosen_by_the_base_alone(tmp_path, capsys):
 
 def test_capped_route_progress_counts_no_distance_past_the_log(tmp_path):
     """route_progress_capped clips each scene's progress to [0, 1]: BASE driving 3x the log where OTHER drives 1x
-    lowers the mean progress by 2/3 per such scene and the capped progress by nothing; driving short still counts."""
+    lowers the mean progress by 2 per such scene and the capped progress by nothing; driving short still counts."""
     def line(i, progress):
         return scene_line(i, metric_record(0), metric_record(0, route_progress=progress))
     base = write_eval(tmp_path / "sft", [line(i, 3.0 if i < 30 else 1.0) for i in range(60)])
