@@ -149,7 +149,10 @@ with open_bare_peer(port) as s:
     wait_for_learner(s, run, timeout=50)
     pub = s.declare_publisher(f"magnified/{run}/rollouts/junk", congestion_control=zenoh.CongestionControl.BLOCK,
                               reliability=zenoh.Reliability.RELIABLE)
-    time.sleep(0.3)
+    deadline = time.monotonic() + 50
+    while not pub.matching_status.matching:  # the token can come before the learner's rollout subscriber reaches us
+        assert time.monotonic() < deadline, "no rollout subscriber"
+        time.sleep(0.05)
     for i in range(30):
         pub.put(os.urandom(16 + i * 7) if i % 2 else b"\x08\x63" + os.urandom(40))
         time.sleep(0.005)
