@@ -127,6 +127,10 @@ class RewardConfig(Section):
                                "clipped to [0, 1] (off by default)", ge=0)
     near_agent: float = _f(0.0, "weight of the near-miss cost to other agents' boxes, as near_edge (off)", ge=0)
     near_m: float = _f(1.0, "the near-miss margin [m]: a clearance under it costs, linearly up to 1 at contact", gt=0)
+    offroad_depth: float = _f(0.0, "weight of the off-road depth cost: how far the ego box is past a road edge over "
+                                   "offroad_depth_m, clipped to [0, 1], per waypoint (off by default)", ge=0)
+    offroad_depth_m: float = _f(10.0, "the depth [m] past a road edge at which the off-road depth cost reaches 1",
+                                gt=0)
     imitation: float = _f(0.0, "weight of the imitation cost: each waypoint's distance from the logged ego position at "
                                "its step, over imitation_m, clipped to 1 (off by default)", ge=0)
     imitation_m: float = _f(10.0, "the distance [m] from the log at which a waypoint's imitation cost reaches 1", gt=0)

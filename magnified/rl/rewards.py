@@ -70,6 +70,14 @@ def nearness(clearance: np.ndarray, margin_m: float) -> np.ndarray:
     return np.clip(np.nan_to_num(x, nan=0.0), 0.0, 1.0)
 
 
+def depth(clearance: np.ndarray, scale_m: float) -> np.ndarray:
+    """The off-road depth cost of a clearance [m]: how far past the edge (-clearance) over scale, clipped to [0, 1]
+    (0 on the road); 0 where the clearance is unknown (NaN)."""
+    with np.errstate(invalid="ignore"):
+        x = -np.asarray(clearance, np.float64) / scale_m
+    return np.clip(np.nan_to_num(x, nan=0.0), 0.0, 1.0)
+
+
 def imitation_cost(log_error: np.ndarray, scale_m: float) -> np.ndarray:
     """The imitation cost of a distance from the log [m]: distance / scale, clipped to [0, 1]; 0 where there is no
     log (NaN)."""
@@ -93,6 +101,7 @@ register_term("progress", lambda c, cfg: -_need(c, "progress"))  # progress is a
 register_term("infeasibility", lambda c, cfg: _need(c, "infeasible"))
 register_term("near_edge", lambda c, cfg: nearness(_need(c, "edge_clearance"), cfg.near_m))
 register_term("near_agent", lambda c, cfg: nearness(_need(c, "agent_clearance"), cfg.near_m))
+register_term("offroad_depth", lambda c, cfg: depth(_need(c, "edge_clearance"), cfg.offroad_depth_m))
 register_term("imitation", lambda c, cfg: imitation_cost(_need(c, "log_error"), cfg.imitation_m))
 PATH_TERMS = ("comfort", "progress", "infeasibility")  # the terms that need the plan's 10 Hz path
 
@@ -101,7 +110,7 @@ def default_weights(cfg: RewardConfig) -> dict[str, float]:
     """Term weights from the config: r_t = -safety ((1-w_o) c_t + w_o I_t), plus the optional terms."""
     return {"overlap": cfg.safety * (1.0 - cfg.w_o), "offroad": cfg.safety * cfg.w_o, "comfort": cfg.comfort,
             "progress": cfg.progress, "infeasibility": cfg.infeasibility, "near_edge": cfg.near_edge,
-            "near_agent": cfg.near_agent, "imitation": cfg.imitation}
+            "near_agent": cfg.near_agent, "offroad_depth": cfg.offroad_depth, "imitation": cfg.imitation}
 
 
 class Reward:
@@ -127,7 +136,8 @@ class Reward:
         w = self.weights.get
         return -(w("overlap", 0.0) * costs.overlap + w("offroad", 0.0) * (costs.offroad & costs.offroad_valid)
                  + w("near_edge", 0.0) * nearness(costs.edge_clearance, self.cfg.near_m)
-                 + w("near_agent", 0.0) * nearness(costs.agent_clearance, self.cfg.near_m))
+                 + w("near_agent", 0.0) * nearness(costs.agent_clearance, self.cfg.near_m)
+                 + w("offroad_depth", 0.0) * depth(costs.edge_clearance, self.cfg.offroad_depth_m))
 
     def imitation_rewards(self, xy: np.ndarray, log_xy: np.ndarray, log_valid: np.ndarray) -> np.ndarray:
         """The imitation term of positions xy (..., K, 2) against the log's (K, 2) at the same steps, valid (K,):

@@ -4,7 +4,7 @@ import pytest
 
 from magnified.config import RewardConfig
 from magnified.metrics.planning import score_plans
-from magnified.rl.rewards import (TERMS, Reward, RewardError, WaypointCosts, nearness, per_waypoint, plan_log_error,
+from magnified.rl.rewards import (TERMS, Reward, RewardError, WaypointCosts, depth, nearness, per_waypoint, plan_log_error,
                                   register_term, token_rewards, waypoint_costs)
 from tests.fixtures import (AgentSpec, constant_velocity_plan, lead_braking_scene, logged_plan, scene_offroad_at,
                             scene_with_overlap_at, straight_road_scene)
@@ -175,6 +175,27 @@ def test_near_miss_terms_from_a_scored_plan():
     assert (terms.terms["near_agent"][beside] < 0).all()
     with pytest.raises(RewardError, match="edge_clearance"):
         Reward(RewardConfig(near_edge=1.0)).waypoint_rewards(_costs([0], [0]))
+
+
+def test_the_offroad_depth_term_grows_with_the_depth_past_the_edge():
+    np.testing.assert_allclose(depth(np.array([0.5, 0.0, -1.0, -4.0, -30.0, np.inf, np.nan]), 10.0),
+                               [0.0, 0.0, 0.1, 0.4, 1.0, 0.0, 0.0])
+    # lane 0 at y = 0, its edge at y = -1.85; the ego 2 m wide: at y = -3.85 its box is 3 m past the edge, at -7.85 7 m
+    scene = straight_road_scene().in_ego_frame()
+    x = np.linspace(0.5, 40.0, 80)
+    far = np.column_stack([x, np.where(np.arange(80) < 40, -3.85, -7.85)])
+    wc = waypoint_costs(score_plans(scene, far[None]), 0, 5)
+    assert wc.offroad[1:].all()
+    reward = Reward(RewardConfig(offroad_depth=0.5, offroad_depth_m=10.0))
+    terms = reward.waypoint_rewards(wc)
+    np.testing.assert_allclose(terms.terms["offroad_depth"][1:7], -0.5 * 0.3, rtol=1e-6)
+    np.testing.assert_allclose(terms.terms["offroad_depth"][9:], -0.5 * 0.7, rtol=1e-6)
+    # the binary cost is the same at both depths; the depth cost is not, and the alternatives see it per step too
+    steps = reward.step_rewards(score_plans(scene, far[None]))
+    assert steps[0, 60] < steps[0, 20] < 0
+    on_road = np.column_stack([x, np.zeros(80)])
+    assert "offroad_depth" not in Reward(RewardConfig()).weights
+    np.testing.assert_allclose(reward.waypoint_rewards(waypoint_costs(score_plans(scene, on_road[None]), 0, 5)).total, 0.0)
 
 
 def test_the_imitation_term_prices_each_waypoints_distance_from_the_log():
