@@ -14,6 +14,12 @@ def test_shipped_configs_load(name):
     assert cfg.trajectory.num_waypoints > 0
 
 
+@pytest.mark.parametrize("name", ["tiny", "paper", "highway"])
+def test_every_shipped_config_lists_every_field(name):
+    tree = tomllib.loads((CONFIGS / f"{name}.toml").read_text())
+    assert {f"{s}.{k}" for s, v in tree.items() for k in v} == {row[0] for row in describe()}
+
+
 def test_override_and_unknown_key():
     cfg = load_config(None, ["rl.alpha=0.3", "eval.agents=idm"])
     assert cfg.rl.alpha == 0.3 and cfg.eval.agents == "idm"
