@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import fnmatch
 import json
 import math
 import operator
@@ -157,22 +158,28 @@ def paired_lines(base: Path, other: Path) -> tuple[list[dict], list[dict], tuple
 
 
 WHERE = re.compile(r"^(open_loop|closed_loop)\.(\w+)\s*(<=|>=|<|>)\s*([-+0-9.eE]+)$")
+WHERE_SCENARIO = re.compile(r"^scenario_id\s*=\s*(\S+)$")
 OPERATORS = {"<=": operator.le, ">=": operator.ge, "<": operator.lt, ">": operator.gt}
+WHERE_FORMS = ("SECTION.METRIC OP VALUE with SECTION open_loop or closed_loop and OP one of <= >= < > (e.g. "
+               "closed_loop.route_progress<=2), or scenario_id=GLOB (e.g. scenario_id=syn-curve-*)")
 
 
 def where_base(b_lines: list[dict], o_lines: list[dict], where: str) -> tuple[list[dict], list[dict]]:
-    """The pairs whose BASE line meets `where`, "SECTION.METRIC OP VALUE" (e.g. closed_loop.route_progress<=2):
-    a subgroup chosen by the baseline's outcome alone, so OTHER's results do not choose its scenes. A pair
+    """The pairs whose BASE line meets `where`: "SECTION.METRIC OP VALUE" (e.g. closed_loop.route_progress<=2), a
+    subgroup chosen by the baseline's outcome alone, so OTHER's results do not choose its scenes; or
+    "scenario_id=GLOB" (fnmatch, e.g. scenario_id=syn-curve-*), a subgroup chosen before either was run. A pair
     whose BASE metric is missing or invalid is left out."""
-    m = WHERE.match(where.strip())
-    if m is None:
-        raise CompareError(f"--where wants SECTION.METRIC OP VALUE with SECTION open_loop or closed_loop and OP one "
-                           f"of <= >= < > (e.g. closed_loop.route_progress<=2), not {where!r}")
-    section, key, op, value = m.group(1), m.group(2), OPERATORS[m.group(3)], float(m.group(4))
-    values, valid = _column(b_lines, section, key)
-    keep = [i for i in range(len(b_lines)) if valid[i] and op(values[i], value)]
+    m, by_id = WHERE.match(where.strip()), WHERE_SCENARIO.match(where.strip())
+    if by_id is not None:
+        keep = [i for i, x in enumerate(b_lines) if fnmatch.fnmatchcase(str(x.get("scenario_id", "")), by_id.group(1))]
+    elif m is not None:
+        section, key, op, value = m.group(1), m.group(2), OPERATORS[m.group(3)], float(m.group(4))
+        values, valid = _column(b_lines, section, key)
+        keep = [i for i in range(len(b_lines)) if valid[i] and op(values[i], value)]
+    else:
+        raise CompareError(f"--where wants {WHERE_FORMS}, not {where!r}")
     if not keep:
-        raise CompareError(f"no scene's BASE {section}.{key} meets {where!r}, --where")
+        raise CompareError(f"no scene of BASE meets {where!r}, --where")
     return [b_lines[i] for i in keep], [o_lines[i] for i in keep]
 
 
@@ -322,8 +329,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         "scenario kind (synthetic scenes: syn-<kind>-s<seed>-<index>)")
     p.add_argument("--where", default=None, metavar="SECTION.METRIC<=VALUE",
                    help="compare only the scenes where BASE's metric meets the condition (OP one of <= >= < >), "
-                        "e.g. closed_loop.route_progress<=2; the subgroup is chosen by BASE alone (default --out: "
-                        "OTHER/where)")
+                        "e.g. closed_loop.route_progress<=2, the subgroup chosen by BASE alone; or whose scenario id "
+                        "matches a glob, e.g. 'scenario_id=syn-curve-*' (default --out: OTHER/where)")
     add_debug_flag(p)
     return p.parse_args(argv)
 

@@ -270,6 +270,28 @@ def test_where_keeps_the_scenes_chosen_by_the_base_alone(tmp_path, capsys):
         assert err.startswith("error: ") and "--where" in err and len(err.strip().splitlines()) == 1
 
 
+def test_where_scenario_id_keeps_the_scenes_whose_id_matches(tmp_path, capsys):
+    """--where scenario_id=GLOB compares one kind of scene: OTHER fixes every curve's overlap and breaks every
+    straight's, so the whole comparison shows no change and each kind shows its own."""
+    def line(i, kind, overlap):
+        return scene_line(i, metric_record(overlap), scenario_id=f"syn-{kind}-follow-s7-{i:06d}")
+    kinds = ["curve" if i % 2 else "straight" for i in range(80)]
+    base = write_eval(tmp_path / "sft", [line(i, k, k == "curve") for i, k in enumerate(kinds)])
+    other = write_eval(tmp_path / "rlft", [line(i, k, k == "straight") for i, k in enumerate(kinds)])
+    whole = compare.compare_dirs(base, other).rates["open_loop"]["overlap_rate"]
+    curves = compare.compare_dirs(base, other, where="scenario_id=syn-curve-*")
+    straights = compare.compare_dirs(base, other, where="scenario_id = syn-straight-*")
+    assert whole.difference == 0 and (whole.fixed, whole.broken) == (40, 40)
+    assert curves.num_scenes == 40 and curves.rates["open_loop"]["overlap_rate"].relative_change == -1.0
+    assert (straights.rates["open_loop"]["overlap_rate"].fixed, straights.rates["open_loop"]["overlap_rate"].broken) \
+        == (0, 40)
+    assert "only the scenes where its scenario_id=syn-curve-*" in curves.base
+    capsys.readouterr()
+    assert compare.main([str(base), str(other), "--where", "scenario_id=syn-merge-*"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "syn-merge-*" in err and len(err.strip().splitlines()) == 1
+
+
 def test_capped_route_progress_counts_no_distance_past_the_log(tmp_path):
     """route_progress_capped clips each scene's progress to [0, 1]: BASE driving 3x the log where OTHER drives 1x
     lowers the mean progress by 2 per such scene and the capped progress by nothing; driving short still counts."""
