@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from magnified.config_fields import ConfigError, Section, option as _f  # noqa: F401  (ConfigError: raised here too)
+from magnified.config_fields import ConfigError, Section, build_section, option as _f  # noqa: F401  (ConfigError: raised here too)
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "default.toml"
 
@@ -278,36 +278,6 @@ class Config:
 # ----------------------------------------------------------------------------- loading
 
 
-def _build(cls: type, values: dict, where: str) -> Any:
-    """Build dataclass `cls` from a nested dict, rejecting unknown keys by full name."""
-    hints = typing.get_type_hints(cls)
-    known = {f.name: f for f in dataclasses.fields(cls)}
-    kwargs = {}
-    for key, value in values.items():
-        name = f"{where}{key}"
-        if key not in known:
-            raise ConfigError(f"unknown config key {name!r} (known: {', '.join(sorted(known))})")
-        typ = hints[key]
-        if dataclasses.is_dataclass(typ):
-            if not isinstance(value, dict):
-                raise ConfigError(f"config key {name!r} is a section, not a value")
-            kwargs[key] = _build(typ, value, f"{name}.")
-        else:
-            kwargs[key] = _coerce(typ, value, name)
-    return cls(**kwargs)
-
-
-def _coerce(typ: Any, value: Any, name: str) -> Any:
-    if typ is float and isinstance(value, int) and not isinstance(value, bool):
-        return float(value)
-    expected = {int: int, float: float, str: str, bool: bool, list: list, dict: dict}.get(typ)
-    if expected is not None:
-        ok = isinstance(value, expected) and not (expected is int and isinstance(value, bool))
-        if not ok:
-            raise ConfigError(f"config key {name!r} must be {expected.__name__}, got {value!r}")
-    return value
-
-
 def _parse_value(text: str) -> Any:
     """Parse an override value as a TOML value; bare words are strings."""
     try:
@@ -344,7 +314,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: {e}") from None
     tree = apply_overrides(tree, overrides or [])
-    return _build(Config, tree, "")
+    return build_section(Config, tree, "")
 
 
 def to_dict(cfg: Any) -> dict:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import typing
 from dataclasses import field
 from typing import Any
 
@@ -56,3 +57,33 @@ class Section:
     def section_name(cls) -> str:
         """The TOML section: the class name without "Config", lower case (SFTConfig -> sft)."""
         return cls.__name__.removesuffix("Config").lower()
+
+
+def build_section(cls: type, values: dict, where: str) -> Any:
+    """Build dataclass `cls` from a nested dict, rejecting unknown keys by full name."""
+    hints = typing.get_type_hints(cls)
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in values.items():
+        name = f"{where}{key}"
+        if key not in known:
+            raise ConfigError(f"unknown config key {name!r} (known: {', '.join(sorted(known))})")
+        typ = hints[key]
+        if dataclasses.is_dataclass(typ):
+            if not isinstance(value, dict):
+                raise ConfigError(f"config key {name!r} is a section, not a value")
+            kwargs[key] = build_section(typ, value, f"{name}.")
+        else:
+            kwargs[key] = _coerce(typ, value, name)
+    return cls(**kwargs)
+
+
+def _coerce(typ: Any, value: Any, name: str) -> Any:
+    if typ is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    expected = {int: int, float: float, str: str, bool: bool, list: list, dict: dict}.get(typ)
+    if expected is not None:
+        ok = isinstance(value, expected) and not (expected is int and isinstance(value, bool))
+        if not ok:
+            raise ConfigError(f"config key {name!r} must be {expected.__name__}, got {value!r}")
+    return value
