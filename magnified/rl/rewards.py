@@ -62,26 +62,29 @@ def _need(costs: WaypointCosts, name: str) -> np.ndarray:
     return np.asarray(v, np.float64)
 
 
+def _unit(x: np.ndarray) -> np.ndarray:
+    """A cost ramp clipped to [0, 1], 0 where it is unknown (NaN)."""
+    return np.clip(np.nan_to_num(x, nan=0.0), 0.0, 1.0)
+
+
 def nearness(clearance: np.ndarray, margin_m: float) -> np.ndarray:
     """The near-miss cost of a clearance [m]: 1 - clearance / margin, clipped to [0, 1] (1 at contact and past it,
     0 from the margin on); 0 where the clearance is unknown (NaN)."""
     with np.errstate(invalid="ignore"):
-        x = 1.0 - np.asarray(clearance, np.float64) / margin_m
-    return np.clip(np.nan_to_num(x, nan=0.0), 0.0, 1.0)
+        return _unit(1.0 - np.asarray(clearance, np.float64) / margin_m)
 
 
 def depth(clearance: np.ndarray, scale_m: float) -> np.ndarray:
     """The off-road depth cost of a clearance [m]: how far past the edge (-clearance) over scale, clipped to [0, 1]
     (0 on the road); 0 where the clearance is unknown (NaN)."""
     with np.errstate(invalid="ignore"):
-        x = -np.asarray(clearance, np.float64) / scale_m
-    return np.clip(np.nan_to_num(x, nan=0.0), 0.0, 1.0)
+        return _unit(-np.asarray(clearance, np.float64) / scale_m)
 
 
 def imitation_cost(log_error: np.ndarray, scale_m: float) -> np.ndarray:
     """The imitation cost of a distance from the log [m]: distance / scale, clipped to [0, 1]; 0 where there is no
     log (NaN)."""
-    return np.clip(np.nan_to_num(np.asarray(log_error, np.float64) / scale_m, nan=0.0), 0.0, 1.0)
+    return _unit(np.asarray(log_error, np.float64) / scale_m)
 
 
 # Each term maps costs (and the reward's config) to a per-waypoint COST (N,); the reward adds -weight * cost.

@@ -4,8 +4,8 @@ import pytest
 
 from magnified.config import RewardConfig
 from magnified.metrics.planning import score_plans
-from magnified.rl.rewards import (TERMS, Reward, RewardError, WaypointCosts, depth, nearness, per_waypoint, plan_log_error,
-                                  register_term, token_rewards, waypoint_costs)
+from magnified.rl.rewards import (TERMS, Reward, RewardError, WaypointCosts, depth, nearness, per_waypoint,
+                                  plan_log_error, register_term, token_rewards, waypoint_costs)
 from tests.fixtures import (AgentSpec, constant_velocity_plan, lead_braking_scene, logged_plan, scene_offroad_at,
                             scene_with_overlap_at, straight_road_scene)
 
