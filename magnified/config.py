@@ -173,6 +173,9 @@ class RLConfig(Section):
                                     "sampled one, priced by the actors (magnified.rl.alternatives); 0 = off", ge=0)
     counterfactual_radius: float = _f(4.0, "rl.counterfactual: the alternatives' reach [m] from the sampled value", gt=0)
     counterfactual_axes: str = _f("xy", "rl.counterfactual: integer tokens priced: xy | y (lateral, at the plan's speed)", choices=("xy", "y"))
+    counterfactual_tail: bool = _f(False, "rl.counterfactual: each alternative also moves the later waypoints by its "
+                                          "offset and is priced by the return to go from its waypoint; false: its own "
+                                          "waypoint's cost alone")
     scene_selection: str = _f("uniform", "scenes the actors sample: uniform | informative (mostly scenes whose "
                                          "sampled plans differ in cost, screened as they are sampled; "
                                          "magnified.rl.selection)", choices=("uniform", "informative"))

@@ -188,7 +188,8 @@ def drive_and_score(world: World, planner, reward: Reward, settings: EvalSetting
             with_g = with_return_to_go(scored[r], plan, togo[r], n // s, reward.cfg.level)
             alts = None if boxes is None else executed_alternatives(
                 scene, plan, *boxes, step, n // s, reward, table, cfg.rl.counterfactual_radius, cfg.trajectory.sim_hz,
-                log_xy=drive.log_xy, log_valid=drive.log_valid, axes=cfg.rl.counterfactual_axes)
+                log_xy=drive.log_xy, log_valid=drive.log_valid, axes=cfg.rl.counterfactual_axes,
+                tail=cfg.rl.counterfactual_tail)
             rollout = to_rollout(scene.in_ego_frame(), plan, with_g, run=run, actor_id=actor_id,
                                  policy_version=policy_version, seed=seed,
                                  group_id=(f"{actor_id}:{batch_index}:{i // samples_per_scene}" if r == 0

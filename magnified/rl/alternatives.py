@@ -93,14 +93,16 @@ def integer_positions(tokens: np.ndarray, ends: np.ndarray, table: IntegerTokens
 def alternatives_against(plan: PlanResult, num_waypoints: int, ego_size: tuple[float, float], agent_corners: np.ndarray,
                          agent_valid: np.ndarray, edges, reward: Reward, table: IntegerTokens, radius: float,
                          hz: float = 10.0, frame: Frame = Frame(), log_xy: np.ndarray | None = None,
-                         log_valid: np.ndarray | None = None, axes: str = "xy") -> Alternatives:
+                         log_valid: np.ndarray | None = None, axes: str = "xy", tail: bool = False) -> Alternatives:
     """The counterfactual integer tokens of the plan's first `num_waypoints` waypoints, each alternative placed at
     its waypoint's own step against the other agents' boxes there: agent_corners (A, N, 4, 2) and agent_valid
     (A, N), N = num_waypoints, and the road edges (EdgeIndex or None), all in the coordinates where the plan's
     frame (its ego at t0, heading +x) is `frame`. The ego box takes the sampled plan's tangent heading. With the
     logged ego at those steps, log_xy (N, 2) and log_valid (N,) in the same coordinates, the imitation term is
     priced too. axes = "y" prices only the y integer tokens: lateral moves in the plan's frame, at the plan's
-    own speed along x."""
+    own speed along x. tail = True moves the waypoints after the alternative's by the same offset, as a plan
+    written on from there would, and prices them too: its reward change is the change of the return to go from
+    that waypoint (tail = False: its own waypoint's alone)."""
     k = min(num_waypoints, plan.num_parsed)
     if k <= 0 or plan.tokens is None or plan.alignment is None or radius <= 0:
         return Alternatives.empty()
@@ -113,28 +115,37 @@ def alternatives_against(plan: PlanResult, num_waypoints: int, ego_size: tuple[f
                 rows.append((w, d, int(where[w, d]), ids, values))
     if not rows:
         return Alternatives.empty()
-    c = max(len(r[3]) for r in rows)
-    xy = np.repeat(np.asarray(plan.xy[:k], np.float64)[None], 2 * c + 1, 0)  # (2C + 1, K, 2): row 2C the plan
-    ok = np.zeros((2 * c + 1, k), bool)
+    base = np.asarray(plan.xy[:k], np.float64)  # (K, 2)
+    first = np.cumsum([0] + [len(r[3]) for r in rows])  # tail: each waypoint-axis's first row
+    if tail:  # one row per alternative, moving its waypoint and every later one: (M + 1, K, 2), the plan last
+        xy = np.repeat(base[None], first[-1] + 1, 0)
+        ok = np.zeros((first[-1] + 1, k), bool)
+        for (w, d, _, ids, values), i in zip(rows, first):
+            xy[i:i + len(values), w:, d] += (values - base[w, d])[:, None]
+            ok[i:i + len(values), w:] = True
+    else:  # one row per candidate rank and axis, holding that rank's move at every waypoint: (2C + 1, K, 2)
+        c = max(len(r[3]) for r in rows)
+        xy = np.repeat(base[None], 2 * c + 1, 0)
+        ok = np.zeros((2 * c + 1, k), bool)
+        for w, d, _, ids, values in rows:
+            xy[d * c:d * c + len(values), w, d] = values
+            ok[d * c:d * c + len(values), w] = True
     ok[-1] = True
-    for w, d, _, ids, values in rows:
-        xy[d * c:d * c + len(values), w, d] = values
-        ok[d * c:d * c + len(values), w] = True
     s = int(round(hz / plan.hz))
     steps = (np.arange(k) + 1) * s - 1  # each waypoint's own step
     heading = plan_headings(upsample(np.asarray(plan.xy, np.float64), plan.hz, hz)[None], 0.0)[0, steps]  # (K,)
     world = frame.to_world(xy)
-    scored = score_plans_against(world, np.repeat(heading[None] + frame.yaw, 2 * c + 1, 0), ego_size,
+    scored = score_plans_against(world, np.repeat(heading[None] + frame.yaw, len(xy), 0), ego_size,
                                  agent_corners[:, :k], agent_valid[:, :k], edges, ok)
-    r = reward.step_rewards(scored)  # (2C + 1, K)
+    r = reward.step_rewards(scored)  # (rows, K)
     if log_xy is not None and reward.uses("imitation"):
         r = r + reward.imitation_rewards(world, log_xy[:k], log_valid[:k])
-    delta = r - r[-1:]
+    delta = np.where(ok, r - r[-1:], 0.0)  # (rows, K)
     positions, token_ids, deltas = [], [], []
-    for w, d, pos, ids, values in rows:
+    for j, (w, d, pos, ids, values) in enumerate(rows):
         positions.append(np.full(len(ids), pos))
         token_ids.append(ids)
-        deltas.append(delta[d * c:d * c + len(ids), w])
+        deltas.append(delta[first[j]:first[j + 1]].sum(1) if tail else delta[d * c:d * c + len(ids), w])
     return Alternatives(np.concatenate(positions).astype(np.int32), np.concatenate(token_ids).astype(np.int32),
                         np.concatenate(deltas).astype(np.float32))
 
@@ -146,7 +157,7 @@ def sdc_size(scene: Scene) -> tuple[float, float]:
 
 
 def alternatives(scene: Scene, plan: PlanResult, reward: Reward, table: IntegerTokens, radius: float,
-                 sim_hz: float = 10.0, axes: str = "xy") -> Alternatives:
+                 sim_hz: float = 10.0, axes: str = "xy", tail: bool = False) -> Alternatives:
     """Open loop: the counterfactual integer tokens of a plan in `scene` (its SDC's ego frame at t0), against
     the logged agents."""
     k = plan.num_parsed
@@ -156,13 +167,13 @@ def alternatives(scene: Scene, plan: PlanResult, reward: Reward, table: IntegerT
     log_xy, log_valid = logged_future(scene, max(k, 1) * s)
     return alternatives_against(plan, k, sdc_size(scene), corners[:, steps], valid[:, steps],
                                 road_edge_index(scene.roadgraph), reward, table, radius, sim_hz,
-                                log_xy=log_xy[steps], log_valid=log_valid[steps], axes=axes)
+                                log_xy=log_xy[steps], log_valid=log_valid[steps], axes=axes, tail=tail)
 
 
 def executed_alternatives(scene: Scene, plan: PlanResult, agent_corners: np.ndarray, agent_valid: np.ndarray,
                           start: int, num_waypoints: int, reward: Reward, table: IntegerTokens, radius: float,
                           sim_hz: float = 10.0, log_xy: np.ndarray | None = None,
-                          log_valid: np.ndarray | None = None, axes: str = "xy") -> Alternatives:
+                          log_valid: np.ndarray | None = None, axes: str = "xy", tail: bool = False) -> Alternatives:
     """Closed loop: the counterfactual integer tokens of the `num_waypoints` waypoints a plan made at drive step
     `start` had executed, against the other agents as they were simulated: agent_corners (A, S, 4, 2) and
     agent_valid (A, S) at the drive's steps 1..S in the world frame of `scene`, the observation the plan was made
@@ -174,4 +185,4 @@ def executed_alternatives(scene: Scene, plan: PlanResult, agent_corners: np.ndar
     log = {} if log_xy is None else dict(log_xy=np.asarray(log_xy)[inside], log_valid=np.asarray(log_valid)[inside])
     return alternatives_against(plan, len(inside), sdc_size(scene), agent_corners[:, inside], agent_valid[:, inside],
                                 road_edge_index(scene.roadgraph), reward, table, radius, sim_hz, scene.ego_frame(),
-                                axes=axes, **log)
+                                axes=axes, tail=tail, **log)

@@ -128,7 +128,8 @@ def collect_rollouts(planner, reward: Reward, scenes: list[Scene], *, samples_pe
         s = scenes[j]
         scored = score_plan(s, p, cfg, reward)
         alts = None if table is None else alternatives(s, p, pricing[decoding], table, cfg.rl.counterfactual_radius,
-                                                       cfg.trajectory.sim_hz, cfg.rl.counterfactual_axes)
+                                                       cfg.trajectory.sim_hz, cfg.rl.counterfactual_axes,
+                                                       cfg.rl.counterfactual_tail)
         out.append(dataclasses.replace(
             to_rollout(s, p, scored, run=run, actor_id=actor_id, policy_version=policy_version, seed=seed,
                        group_id=f"{actor_id}:{batch_index}:{j}", alts=alts), decoding=decoding))

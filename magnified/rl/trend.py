@@ -14,6 +14,7 @@ The scenes of two versions differ, so neither test is paired, and their interval
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import json
 import sys
 from collections import defaultdict
@@ -70,12 +71,17 @@ def fit(version: np.ndarray, values: np.ndarray) -> Shift:
                  (float(change - half), float(change + half)), float(res.pvalue))
 
 
-def trend(rollouts, bins: int = 5, decoding: str = "") -> dict:
+def trend(rollouts, bins: int = 5, decoding: str = "", scenes: str | None = None) -> dict:
     """Per-bin means, the last bin against the first, and the fit over every version (see the module
-    docstring), of the plans decoded as `decoding` (see units)."""
-    u = units(list(rollouts), decoding)
+    docstring), of the plans decoded as `decoding` (see units); `scenes`: only those of the scenes whose id
+    matches that glob (fnmatch, e.g. "syn-curve-*")."""
+    rollouts = list(rollouts)
+    if scenes is not None:
+        rollouts = [r for r in rollouts if fnmatch.fnmatchcase(r.scene_id, scenes)]
+    u = units(rollouts, decoding)
     if len(u["version"]) == 0:
-        raise ValueError(f"the archive holds no {'median' if decoding else 'sampled'} plans")
+        which = f" of a scene matching {scenes!r}" if scenes is not None else ""
+        raise ValueError(f"the archive holds no {'median' if decoding else 'sampled'} plans{which}")
     lo, hi = float(u["version"].min()), float(u["version"].max())
     edges = np.linspace(lo, hi, bins + 1)
     index = np.clip(np.searchsorted(edges, u["version"], side="right") - 1, 0, bins - 1)
@@ -178,18 +184,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
     parser.add_argument("--median", action="store_true",
                         help="the median plans (actor.median_plans), the ones evaluation scores, not the samples")
+    parser.add_argument("--scenes", metavar="GLOB",
+                        help="only the plans of scenes whose id matches GLOB (fnmatch), e.g. 'syn-curve-*'")
     args = parser.parse_args(argv)
     if args.bins < 2:
         parser.error("--bins must be at least 2")
     try:
-        t = trend(iter_archive(args.path), args.bins, "median" if args.median else "")
+        t = trend(iter_archive(args.path), args.bins, "median" if args.median else "", args.scenes)
     except (ArchiveError, ValueError) as e:
         print(f"error: {args.path}: {e}", file=sys.stderr)
         return 2
     if args.json:
         print(json.dumps(to_json(t), indent=1))
     else:
-        print(format_trend(t, args.path, "median plans" if args.median else "sampled plans"))
+        source = f"{args.path}, scenes {args.scenes}" if args.scenes else args.path
+        print(format_trend(t, source, "median plans" if args.median else "sampled plans"))
     return 0
 
 

@@ -95,6 +95,31 @@ def test_lateral_alternatives_keep_only_the_y_tokens_and_their_prices():
         assert np.array_equal(getattr(lateral, name), getattr(both, name)[keep])
 
 
+def test_tail_alternatives_move_the_later_waypoints_and_price_their_return_to_go():
+    # the fixture above: a car parked beside waypoint 3 (x = 20, y = 3.7), the road edge at y = -1.85
+    scene = straight_road_scene(agents=(AgentSpec(x=20.0, y=3.7, length=4.5, width=2.0),)).in_ego_frame()
+    plan = text_plan(np.column_stack([5.0 * np.arange(1, 9), np.full(8, 0.25)]))
+    cfg = Config()
+    own = alternatives(scene, plan, Reward(cfg.reward), TABLE, 4.0)
+    tail = alternatives(scene, plan, Reward(cfg.reward), TABLE, 4.0, tail=True)
+    assert np.array_equal(own.positions, tail.positions) and np.array_equal(own.token_ids, tail.token_ids)
+    where = integer_positions(plan.tokens, plan.alignment.waypoint_token, TABLE)
+
+    def delta(alts, w, d, value):
+        ids, values = TABLE.candidates(int(plan.tokens[where[w, d]]), float(plan.xy[w, d]), 4.0)
+        sel = (alts.positions == where[w, d]) & (alts.token_ids == ids[np.isclose(values, value)][0])
+        return float(alts.reward_deltas[sel][0])
+
+    w_o = cfg.reward.w_o
+    # waypoint 0 moved into the next lane: free on its own, but the rest of the plan, moved with it, meets the car
+    assert delta(own, 0, 1, 3.25) == 0.0 and delta(tail, 0, 1, 3.25) == -(1 - w_o)
+    # over the edge at waypoint 2: its own cost once, or every waypoint from there on (2..7)
+    assert delta(own, 2, 1, -1.25) == -w_o and delta(tail, 2, 1, -1.25) == pytest.approx(-6 * w_o)
+    # the last waypoint has no later ones: both prices agree
+    assert np.allclose(*(a.reward_deltas[a.positions == where[7, 1]] for a in (own, tail)))
+    assert np.all(tail.reward_deltas[tail.token_ids == plan.tokens[tail.positions]] == 0.0)  # the sampled tokens
+
+
 def test_near_miss_terms_price_alternatives_that_stay_on_the_road():
     # the road edge at y = -1.85 and a 2 m wide ego: a box centred at y has 0.85 + y m of clearance to it
     scene = straight_road_scene().in_ego_frame()

@@ -84,3 +84,24 @@ def test_median_plans_are_their_own_trend_and_stay_out_of_the_samples(tmp_path):
     assert out.returncode == 0 and "median plans" in out.stdout and "overlap_rate 1.000 -> 0.000" in out.stdout
     with pytest.raises(ValueError, match="no median plans"):
         trend(iter_archive(archive(tmp_path / "plain", sampled)), decoding="median")
+
+
+def test_a_scene_glob_keeps_one_kind_of_scene(tmp_path):
+    import dataclasses
+
+    def kind(r, name):
+        return dataclasses.replace(r, scene_id=f"syn-{name}-{r.group_id}")
+
+    # curves never improve; straights stop overlapping: the whole archive shows a fall, each kind its own
+    curves = [kind(plan(v, g, True), "curve") for v in (0, 4) for g in range(4)]
+    straights = [kind(plan(v, 10 + g, v == 0), "straight") for v in (0, 4) for g in range(4)]
+    path = archive(tmp_path / "run", curves + straights)
+    assert trend(iter_archive(path))["last_vs_first"]["overlap_rate"].difference == -0.5
+    t = trend(iter_archive(path), scenes="syn-curve-*")
+    assert t["units"] == 8 and t["last_vs_first"]["overlap_rate"].difference == 0.0
+    assert trend(iter_archive(path), scenes="syn-[!c]*")["last_vs_first"]["overlap_rate"].difference == -1.0
+    with pytest.raises(ValueError, match="matching 'syn-merge-\\*'"):
+        trend(iter_archive(path), scenes="syn-merge-*")
+    out = subprocess.run([sys.executable, "-m", "magnified.rl.trend", str(path.parent), "--scenes", "syn-curve-*",
+                          "--bins", "2"], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0 and "scenes syn-curve-*: 8 groups" in out.stdout, out.stderr
