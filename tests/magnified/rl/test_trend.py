@@ -94,12 +94,12 @@ def test_a_scene_glob_keeps_one_kind_of_scene(tmp_path):
 
     # curves never improve; straights stop overlapping: the whole archive shows a fall, each kind its own
     curves = [kind(plan(v, g, True), "curve") for v in (0, 4) for g in range(4)]
-    straights = [kind(plan(v, 10 + g, v == 0), "straight") for v in (0, 4) for g in range(4)]
+    straights = [kind(plan(v, 10 + g, g < 3 if v == 0 else g < 1), "straight") for v in (0, 4) for g in range(4)]
     path = archive(tmp_path / "run", curves + straights)
-    assert trend(iter_archive(path))["last_vs_first"]["overlap_rate"].difference == -0.5
+    assert trend(iter_archive(path))["last_vs_first"]["overlap_rate"].difference == pytest.approx(-0.25)
     t = trend(iter_archive(path), scenes="syn-curve-*")
     assert t["units"] == 8 and t["last_vs_first"]["overlap_rate"].difference == 0.0
-    assert trend(iter_archive(path), scenes="syn-[!c]*")["last_vs_first"]["overlap_rate"].difference == -1.0
+    assert trend(iter_archive(path), scenes="syn-[!c]*")["last_vs_first"]["overlap_rate"].difference == pytest.approx(-0.5)
     with pytest.raises(ValueError, match="matching 'syn-merge-\\*'"):
         trend(iter_archive(path), scenes="syn-merge-*")
     out = subprocess.run([sys.executable, "-m", "magnified.rl.trend", str(path.parent), "--scenes", "syn-curve-*",
