@@ -171,6 +171,9 @@ class RLConfig(Section):
                                "every token", choices=("all", "integers", "none"))
     counterfactual: float = _f(0.0, "weight of the expected gradient over each waypoint's integer values near the "
                                     "sampled one, priced by the actors (magnified.rl.alternatives); 0 = off", ge=0)
+    counterfactual_eta: float = _f(0.0, "rl.counterfactual: 0 = the expected gradient (it vanishes with the policy's "
+                                        "mass on a value); > 0 = move each token toward pi * exp(dr / eta) over its "
+                                        "alternatives, renormalised (a target, in nats)", ge=0)
     counterfactual_radius: float = _f(4.0, "rl.counterfactual: the alternatives' reach [m] from the sampled value", gt=0)
     counterfactual_axes: str = _f("xy", "rl.counterfactual: integer tokens priced: xy | y (lateral, at the plan's speed)", choices=("xy", "y"))
     counterfactual_tail: bool = _f(False, "rl.counterfactual: each alternative also moves the later waypoints by its "

@@ -162,20 +162,46 @@ def advantage_scale(adv_raw: torch.Tensor, mask: torch.Tensor, advantage_norm: s
     return mean_std(adv_raw, mask, eps)[1]
 
 
+def _per_position(x: torch.Tensor, where: torch.Tensor, length: int) -> torch.Tensor:
+    """(B, M) each alternative's position's sum of x over that position's alternatives."""
+    return torch.zeros(x.shape[0], length, device=x.device, dtype=x.dtype).scatter_add(1, where, x).gather(1, where)
+
+
+def _position_max(x: torch.Tensor, where: torch.Tensor, valid: torch.Tensor, length: int) -> torch.Tensor:
+    """(B, M) the max of x over each alternative's position's valid alternatives (-inf where there are none)."""
+    x = torch.where(valid, x, torch.full_like(x, -torch.inf))
+    top = torch.full((x.shape[0], length), -torch.inf, device=x.device, dtype=x.dtype)
+    return top.scatter_reduce(1, where, x, reduce="amax").gather(1, where)
+
+
 def counterfactual_rows(logp_all: torch.Tensor, positions: torch.Tensor, token_ids: torch.Tensor,
-                        deltas: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """(B,) each row's sum over its alternatives' positions t of sum_v pi(v | s_t) (dr_v - b_t), b_t the
-    pi-weighted mean of dr over t's alternatives (detached): the expected policy gradient's surrogate over those
-    tokens' values, in closed form. logp_all (B, L, V) log pi at the sampling temperature; positions, token_ids
-    (B, M) int64, deltas (B, M) reward changes, valid (B, M) bool (magnified.rl.alternatives)."""
+                        deltas: torch.Tensor, valid: torch.Tensor, eta: float = 0.0) -> torch.Tensor:
+    """(B,) each row's surrogate over its alternatives' positions t, to be maximised. logp_all (B, L, V) log pi at
+    the sampling temperature; positions, token_ids (B, M) int64, deltas (B, M) reward changes, valid (B, M) bool
+    (magnified.rl.alternatives).
+
+    eta = 0: sum_v pi(v | s_t) (dr_v - b_t), b_t the pi-weighted mean of dr over t's alternatives (detached): the
+    expected policy gradient over those tokens' values, in closed form. It vanishes with pi(v), so a value the
+    policy all but rules out gets almost no push however much less it costs.
+    eta > 0: sum_v (q_v - pi~_v) log pi(v | s_t), with pi~ the policy renormalised over t's alternatives and
+    q_v proportional to pi~_v exp(dr_v / eta) (both detached): the cross-entropy toward that re-weighted target
+    (MPO's), minus the policy's own, so that equal dr give exactly zero."""
     b, l, v = logp_all.shape
-    flat = (positions.clamp(0, l - 1) * v + token_ids.clamp(0, v - 1))  # (B, M)
-    p = logp_all.reshape(b, l * v).gather(1, flat).exp() * valid  # (B, M)
+    where = positions.clamp(0, l - 1)
+    flat = (where * v + token_ids.clamp(0, v - 1))  # (B, M)
+    logp = logp_all.reshape(b, l * v).gather(1, flat)  # (B, M)
+    p = logp.exp() * valid  # (B, M)
+    if eta > 0:
+        with torch.no_grad():
+            zero = torch.zeros_like(logp)
+            w_own = torch.where(valid, (logp - _position_max(logp, where, valid, l)).exp(), zero)
+            tilt = ((deltas - _position_max(deltas, where, valid, l)) / eta).exp()
+            w = torch.where(valid, w_own * tilt, zero)  # equal dr: exactly w_own
+            own = w_own / _per_position(w_own, where, l).clamp(min=1e-30)
+            q = w / _per_position(w, where, l).clamp(min=1e-30)
+        return ((q - own) * logp * valid).sum(-1)
     with torch.no_grad():
-        where = positions.clamp(0, l - 1)
-        mass = torch.zeros(b, l, device=p.device).scatter_add(1, where, p)  # (B, L)
-        weighted = torch.zeros(b, l, device=p.device).scatter_add(1, where, p * deltas)  # (B, L)
-        base = (weighted / mass.clamp(min=1e-12)).gather(1, where)  # (B, M)
+        base = _per_position(p * deltas, where, l) / _per_position(p, where, l).clamp(min=1e-12)  # (B, M)
     return (p * (deltas - base) * valid).sum(-1)
 
 
@@ -204,6 +230,7 @@ def rl_loss(
     sampled: torch.Tensor | None = None,
     counterfactual: float = 0.0,
     alternatives: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+    counterfactual_eta: float = 0.0,
 ) -> RLLoss:
     """The loss of docs/design.md.
 
@@ -221,7 +248,8 @@ def rl_loss(
     sampled (B,) bool: rows whose plans were sampled (default: all). The others (median plans) take no part in the
     advantages, the policy gradient or the value loss: they train through the counterfactual term and the KL only
     counterfactual: weight of the closed-form expected policy gradient over the alternatives (positions, token
-    ids, reward deltas, valid; each (B, M)), divided by the advantages' scale and added to the policy gradient
+    ids, reward deltas, valid; each (B, M)), divided by the advantages' scale and added to the policy gradient;
+    counterfactual_eta > 0: the target form of counterfactual_rows instead, in nats, not divided by the scale
     rows: the batch is this rank's equal share of a data-parallel batch: the advantages come from the whole
     batch (whitening and group baselines span it), and the terms' sums over this share, divided by its size
     and averaged over the ranks (as DDP averages gradients), are the whole batch's
@@ -254,7 +282,8 @@ def rl_loss(
     surrogate = weight * logp * adv * (pg_rows_mask if pg_mask is None else pg_rows_mask & pg_mask).float()  # (B, L)
     pg_rows = -surrogate.sum(-1) / batch  # (B,)
     if counterfactual > 0 and alternatives is not None:
-        pg_rows = pg_rows - counterfactual * counterfactual_rows(logp_all, *alternatives) / scale / batch
+        term = counterfactual_rows(logp_all, *alternatives, eta=counterfactual_eta)  # (B,)
+        pg_rows = pg_rows - counterfactual * term / (1.0 if counterfactual_eta > 0 else scale) / batch
     pg = pg_rows.sum()
     kl_tok = kl_to_reference(logits, ref_logits, actions, kl_estimator) * maskf  # (B, L)
     kl = kl_tok.sum() / batch

@@ -111,7 +111,7 @@ class RLFTLearner:
                        baseline=cfg.rl.baseline, advantage_norm=cfg.rl.advantage_norm, group=batch.group,
                        waypoint_ends=batch.waypoint_ends, waypoint_ends_valid=batch.waypoint_ends_valid, rows=rows,
                        pg_mask=None if self.pg_skip is None else ~self.pg_skip[batch.actions], sampled=batch.sampled,
-                       counterfactual=cfg.rl.counterfactual,
+                       counterfactual=cfg.rl.counterfactual, counterfactual_eta=cfg.rl.counterfactual_eta,
                        alternatives=(batch.alt_positions, batch.alt_token_ids, batch.alt_reward_deltas, batch.alt_valid))
 
     def step(self, batch: RLBatch, rows: Rows | None = None) -> dict[str, float]:

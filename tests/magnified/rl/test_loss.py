@@ -153,6 +153,38 @@ def test_counterfactual_rows_are_the_expected_gain_over_each_positions_alternati
     assert g[0, 0].abs().max() == 0 and g[1, 0].abs().max() == 0 and g[0, 2].abs().max() == 0
 
 
+def test_the_target_form_moves_a_cheaper_value_the_policy_all_but_rules_out():
+    """eta > 0: the gradient toward pi~ exp(dr / eta) by hand; equal reward changes give exactly zero; and where the
+    expected form's push on a value of probability ~1e-4 is ~1e-4, the target's is over a hundred times that."""
+    logits = torch.zeros(1, 2, 6)
+    logits[0, 1, 0] = 9.0  # the policy's favourite at position 1 is token 0, token 3 is all but ruled out
+    logits.requires_grad_(True)
+    positions, token_ids = torch.tensor([[1, 1, 1]]), torch.tensor([[0, 2, 3]])
+    deltas, valid = torch.tensor([[0.0, 0.0, 0.5]]), torch.ones(1, 3, dtype=torch.bool)
+    eta = 0.1
+    got = counterfactual_rows(torch.log_softmax(logits, -1), positions, token_ids, deltas, valid, eta=eta)
+    got.sum().backward()
+    p = torch.softmax(logits.detach()[0, 1], -1)
+    own = p[[0, 2, 3]] / p[[0, 2, 3]].sum()
+    q = own * torch.exp(deltas[0] / eta)
+    q = q / q.sum()
+    coef = torch.zeros(6)
+    coef[[0, 2, 3]] = q - own  # d/dz of sum_v c_v log softmax(z)_v = c - p * sum(c)
+    want = coef - p * coef.sum()
+    assert torch.allclose(logits.grad[0, 1], want, atol=1e-6)
+    assert logits.grad[0, 0].abs().max() == 0
+    push = float(logits.grad[0, 1, 3])
+    assert push > 0.01 and float(logits.grad[0, 1, 0]) < -0.01
+    expected = torch.zeros_like(logits, requires_grad=True)
+    counterfactual_rows(torch.log_softmax(logits.detach() + expected, -1), positions, token_ids, deltas,
+                        valid).sum().backward()
+    assert 0 < 100 * float(expected.grad[0, 1, 3]) < push, "the expected form hardly moves it"
+    flat = torch.zeros_like(logits, requires_grad=True)
+    counterfactual_rows(torch.log_softmax(logits.detach() + flat, -1), positions, token_ids, torch.zeros(1, 3),
+                        valid, eta=eta).sum().backward()
+    assert float(flat.grad.abs().max()) == 0.0
+
+
 def test_the_counterfactual_term_adds_to_the_policy_gradient_and_vanishes_without_reward_changes():
     logits, ref, actions, rewards, mask, kw = two_plans(2)
     alts = (torch.tensor([[0, 0], [1, 1]]), torch.tensor([[0, 3], [2, 1]]), torch.tensor([[0.0, -1.0], [0.0, 0.5]]),
