@@ -185,7 +185,8 @@ def counterfactual_rows(logp_all: torch.Tensor, positions: torch.Tensor, token_i
     policy all but rules out gets almost no push however much less it costs.
     eta > 0: sum_v (q_v - pi~_v) log pi(v | s_t), with pi~ the policy renormalised over t's alternatives and
     q_v proportional to pi~_v exp(dr_v / eta) (both detached): the cross-entropy toward that re-weighted target
-    (MPO's), minus the policy's own, so that equal dr give exactly zero."""
+    (MPO's), minus the policy's own, so that equal dr give exactly zero; its value is 0 (a log-prob sum says
+    nothing), its gradient that of the target."""
     b, l, v = logp_all.shape
     where = positions.clamp(0, l - 1)
     flat = (where * v + token_ids.clamp(0, v - 1))  # (B, M)
@@ -199,7 +200,7 @@ def counterfactual_rows(logp_all: torch.Tensor, positions: torch.Tensor, token_i
             w = torch.where(valid, w_own * tilt, zero)  # equal dr: exactly w_own
             own = w_own / _per_position(w_own, where, l).clamp(min=1e-30)
             q = w / _per_position(w, where, l).clamp(min=1e-30)
-        return ((q - own) * logp * valid).sum(-1)
+        return ((q - own) * (logp - logp.detach()) * valid).sum(-1)  # its value 0, its gradient the target's
     with torch.no_grad():
         base = _per_position(p * deltas, where, l) / _per_position(p, where, l).clamp(min=1e-12)  # (B, M)
     return (p * (deltas - base) * valid).sum(-1)
