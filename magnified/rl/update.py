@@ -72,6 +72,8 @@ class RLFTLearner:
         self.pg_skip = None  # (V,) bool: tokens the policy gradient leaves out (rl.pg_tokens)
         if cfg.rl.pg_tokens == "none" and cfg.rl.counterfactual <= 0:
             raise ValueError("rl.pg_tokens = none leaves only the KL to train: set rl.counterfactual > 0")
+        if cfg.rl.counterfactual_eta > 0 and cfg.rl.counterfactual <= 0:
+            raise ValueError("rl.counterfactual_eta shapes rl.counterfactual's term, which is off: set rl.counterfactual > 0")
         if cfg.rl.pg_tokens != "all":
             if tokenizer is None:
                 raise ValueError(f"rl.pg_tokens = {cfg.rl.pg_tokens} needs the tokenizer, to find the fraction tokens")

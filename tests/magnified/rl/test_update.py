@@ -77,6 +77,8 @@ def test_pg_tokens_none_leaves_only_the_counterfactual_term(tiny):
     assert pg[0] != 0.0 and pg[1] == 0.0
     with pytest.raises(ValueError, match="rl.counterfactual > 0"):
         fresh(cfg, tok, pg_tokens="none")
+    with pytest.raises(ValueError, match="rl.counterfactual_eta .* set rl.counterfactual > 0"):
+        fresh(cfg, tok, counterfactual_eta=0.1)
 
 
 def gradients_of_one_step(learner, b):
