@@ -191,7 +191,6 @@ def counterfactual_rows(logp_all: torch.Tensor, positions: torch.Tensor, token_i
     where = positions.clamp(0, l - 1)
     flat = (where * v + token_ids.clamp(0, v - 1))  # (B, M)
     logp = logp_all.reshape(b, l * v).gather(1, flat)  # (B, M)
-    p = logp.exp() * valid  # (B, M)
     if eta > 0:
         with torch.no_grad():
             zero = torch.zeros_like(logp)
@@ -201,6 +200,7 @@ def counterfactual_rows(logp_all: torch.Tensor, positions: torch.Tensor, token_i
             own = w_own / _per_position(w_own, where, l).clamp(min=1e-30)
             q = w / _per_position(w, where, l).clamp(min=1e-30)
         return ((q - own) * (logp - logp.detach()) * valid).sum(-1)  # its value 0, its gradient the target's
+    p = logp.exp() * valid  # (B, M)
     with torch.no_grad():
         base = _per_position(p * deltas, where, l) / _per_position(p, where, l).clamp(min=1e-12)  # (B, M)
     return (p * (deltas - base) * valid).sum(-1)
